@@ -1,0 +1,43 @@
+# Two commands on a fresh machine: `make serve` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+SERVE_VENV ?= .venv-serve
+# A CPU build of torch lies on this kind of machine's disk; unpinned, pip pulls CUDA.
+TORCH ?= torch==2.13.0
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: serve test lint setup setup-serve clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q $(TORCH)
+	$(VENV)/bin/pip install -q -e '.[train,serve,client,dev]'
+	touch $@
+
+$(SERVE_VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(SERVE_VENV)
+	$(SERVE_VENV)/bin/pip install -q --upgrade pip
+	$(SERVE_VENV)/bin/pip install -q -e '.[serve]'
+	touch $@
+
+setup: $(VENV)/.installed
+setup-serve: $(SERVE_VENV)/.installed
+
+## Serve the shipped models (the serving install has no torch).
+serve: $(SERVE_VENV)/.installed
+	$(SERVE_VENV)/bin/uvicorn service.app:app --host $(HOST) --port $(PORT)
+
+## Run the test suite; pytest's "no tests collected" (exit 5) is a failure.
+test: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+clean:
+	rm -rf $(VENV) $(SERVE_VENV) .pytest_cache .ruff_cache

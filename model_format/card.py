@@ -1,0 +1,245 @@
+"""The model folder: the one contract between trainer, service and clients.
+
+A model folder holds:
+
+- ``model.json``: the model card below (``ModelCard``), everything needed to act;
+- ``actor.onnx``: one evaluation of the flow actor, ``(obs, u, t) -> (velocity, sigma)``;
+- ``critic.onnx``: the twin critics, ``(obs, action) -> (q1, q2)``;
+- ``policy.onnx``: the whole deterministic sampler plus Q-guided selection in one graph,
+  ``(obs, noise, steps) -> (action, q_value)``.
+
+This module depends on pydantic and the standard library only, so the trainer (which
+writes folders), the service (which reads them) and tests all share one definition.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+FORMAT_VERSION = 1
+CARD_FILE = "model.json"
+ACTOR_FILE = "actor.onnx"
+CRITIC_FILE = "critic.onnx"
+POLICY_FILE = "policy.onnx"
+ONNX_FILES = (ACTOR_FILE, CRITIC_FILE, POLICY_FILE)
+
+
+class ModelFolderError(Exception):
+    """A model folder is missing, corrupt, or does not match its card."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ActionSpec(_Strict):
+    """How the flow's pre-squash state ``u`` becomes an env action.
+
+    ``action = tanh(u) * (high - low) / 2 + (high + low) / 2``, elementwise.
+    """
+
+    low: list[float]
+    high: list[float]
+    squash: Literal["tanh"] = "tanh"
+
+
+class TimeEncoding(_Strict):
+    """How the actor sees flow time ``t`` in [0, 1] (computed inside ``actor.onnx``).
+
+    Features are ``[t, sin(w_1 t), ..., sin(w_m t), cos(w_1 t), ..., cos(w_m t)]``.
+    """
+
+    kind: Literal["fourier"] = "fourier"
+    frequencies: list[float]
+
+
+class SamplerSpec(_Strict):
+    """The hybrid sampler the policy was trained with (paper Sec. 4.1)."""
+
+    steps: int = Field(ge=1, description="K, total flow steps in training")
+    tail: int = Field(ge=0, description="L, stochastic tail steps (the last L of K)")
+    solver: Literal["heun", "euler"] = Field(description="prefix ODE solver")
+    default_candidates: int = Field(ge=1, description="N for Q-guided selection")
+    selection: Literal["min_q"] = Field("min_q", description="candidates are scored by min(q1, q2); the best is kept")
+
+    @model_validator(mode="after")
+    def _tail_fits(self) -> SamplerSpec:
+        if self.tail > self.steps:
+            raise ValueError(f"tail L={self.tail} exceeds steps K={self.steps}")
+        return self
+
+
+class EvalResult(_Strict):
+    """Return of one evaluation protocol at the end of training."""
+
+    steps: int
+    candidates: int
+    episodes: int
+    return_mean: float
+    return_std: float
+
+
+class TrainingInfo(_Strict):
+    """Where the model came from."""
+
+    algorithm: Literal["TRFP"] = "TRFP"
+    env_steps: int
+    seed: int
+    finished: bool
+    command: str
+    wall_time_s: float
+    config: dict
+
+
+class ModelCard(_Strict):
+    """Everything a runtime needs to act with a model folder, in any language."""
+
+    format_version: int = FORMAT_VERSION
+    name: str
+    env_id: str
+    obs_dim: int = Field(ge=1)
+    act_dim: int = Field(ge=1)
+    action: ActionSpec
+    time_encoding: TimeEncoding
+    sampler: SamplerSpec
+    training: TrainingInfo
+    eval: dict[str, EvalResult] = Field(default_factory=dict, description="final returns keyed by protocol name")
+    files: dict[str, str] = Field(default_factory=dict, description="sha256 hex digest of each ONNX file")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ModelCard:
+        if self.format_version != FORMAT_VERSION:
+            raise ValueError(
+                f"format_version {self.format_version} is not supported (this code reads version {FORMAT_VERSION})"
+            )
+        if len(self.action.low) != self.act_dim or len(self.action.high) != self.act_dim:
+            raise ValueError("action.low and action.high must each have act_dim values")
+        if any(lo >= hi for lo, hi in zip(self.action.low, self.action.high)):
+            raise ValueError("action.low must be below action.high in every dimension")
+        return self
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 digest of a file."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_card(folder: Path | str) -> ModelCard:
+    """Read and validate ``model.json`` of a model folder (files are not checked)."""
+    folder = Path(folder)
+    path = folder / CARD_FILE
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ModelFolderError(f"{folder}: no {CARD_FILE}") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ModelFolderError(f"{folder}: {CARD_FILE} is not readable JSON ({exc})") from None
+    try:
+        return ModelCard.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "card"
+        raise ModelFolderError(f"{folder}: {CARD_FILE} invalid at {where}: {first['msg']}") from None
+
+
+def load_card(folder: Path | str) -> ModelCard:
+    """Read the card and check that every ONNX file exists and matches its sha256."""
+    folder = Path(folder)
+    card = read_card(folder)
+    for name in ONNX_FILES:
+        expected = card.files.get(name)
+        if expected is None:
+            raise ModelFolderError(f"{folder}: {CARD_FILE} lists no sha256 for {name}")
+        path = folder / name
+        if not path.is_file():
+            raise ModelFolderError(f"{folder}: {name} is missing")
+        if sha256_file(path) != expected:
+            raise ModelFolderError(f"{folder}: {name} does not match the sha256 in {CARD_FILE}")
+    return card
+
+
+def write_model_folder(dest: Path | str, card: ModelCard, onnx_bytes: dict[str, bytes]) -> ModelCard:
+    """Write a complete model folder atomically and return the card with file hashes.
+
+    Files go to a temporary sibling folder first, which is then renamed onto ``dest``; an
+    existing folder at ``dest`` is replaced only once the new one is complete, so a
+    reader never sees a half-written folder.
+    """
+    dest = Path(dest)
+    missing = set(ONNX_FILES) - set(onnx_bytes)
+    if missing:
+        raise ValueError(f"missing ONNX files: {sorted(missing)}")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
+    try:
+        hashes = {}
+        for name, data in onnx_bytes.items():
+            (tmp / name).write_bytes(data)
+            hashes[name] = hashlib.sha256(data).hexdigest()
+        card = card.model_copy(update={"files": hashes})
+        (tmp / CARD_FILE).write_text(card.model_dump_json(indent=2) + "\n")
+        os.chmod(tmp, 0o755)
+        if dest.exists():
+            old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
+            os.replace(dest, old)
+            os.replace(tmp, dest)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return card
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of the sampler: integrate from ``t0`` to ``t1``."""
+
+    t0: float
+    t1: float
+    second_order: bool  # Heun (2 evaluations) instead of Euler (1)
+    noisy: bool  # add sigma * eps (stochastic tail, Eq. hybrid_transition)
+
+
+def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list[Step]:
+    """The steps taken for ``n_steps`` flow steps on the grid ``t_k = k / n_steps``.
+
+    The rule, shared by training, export and serving:
+
+    - a step uses the second-order solver (Heun, if the sampler's solver is Heun) only when
+      it ends inside the ODE prefix ``[0, (K-L)/K]``, where flow straightening trains the
+      field; a step ending later is an Euler step, so the field is never evaluated at
+      times nothing trained (e.g. one-step sampling is one Euler step from t=0, dt=1);
+    - ``stochastic``: the last ``min(L, n_steps)`` steps add ``sigma * eps`` (the
+      training sampler when ``n_steps == K``); otherwise the tail is dropped (Sec. 4.5).
+    """
+    if n_steps < 1:
+        raise ValueError("n_steps must be at least 1")
+    k, tail = sampler.steps, sampler.tail
+    prefix_end = (k - tail) / k
+    n_noisy = min(tail, n_steps) if stochastic else 0
+    plan = []
+    for i in range(n_steps):
+        t0, t1 = i / n_steps, (i + 1) / n_steps
+        heun = sampler.solver == "heun" and t1 <= prefix_end + 1e-6
+        plan.append(Step(t0, t1, heun, noisy=i >= n_steps - n_noisy))
+    return plan
+
+
+def actor_evaluations(plan: list[Step]) -> int:
+    """Actor network evaluations (NFE) one sample of ``plan`` costs."""
+    return sum(2 if step.second_order else 1 for step in plan)

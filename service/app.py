@@ -1,0 +1,174 @@
+"""The policy service: ``uvicorn service.app:app``.
+
+Loads every model folder under ``TRFP_MODEL_DIR`` (default: the shipped ``models/``)
+with ONNX Runtime and answers ``POST /act``. It never imports torch.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+from contextlib import asynccontextmanager
+
+import numpy as np
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.registry import ModelRegistry
+from service.schemas import ActRequest, ActResponse, ErrorBody, ModelList
+from service.settings import Settings
+
+log = logging.getLogger("trfp.service")
+DEFAULT_CANDIDATES = 4
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    """Read the settings and load the models once, before serving."""
+    settings = Settings()
+    registry = ModelRegistry(settings.model_dir, settings.ort_threads, settings.default_model)
+    registry.load_all()
+    app.state.settings, app.state.registry = settings, registry
+    yield
+
+
+app = FastAPI(
+    title="trfp policy service",
+    description="One-step flow policies (TRFP) served with ONNX Runtime.",
+    version="0.1.0",
+    lifespan=lifespan,
+    responses={422: {"model": ErrorBody}},
+)
+
+
+def _field(error: dict) -> str:
+    if error["type"] == "json_invalid":
+        return "body"
+    parts = [str(p) for p in error["loc"] if p != "body"]
+    return ".".join(parts) or "body"
+
+
+def _message(error: dict) -> str:
+    if error["type"] == "json_invalid":
+        return f"the body is not valid JSON ({error.get('ctx', {}).get('error', 'decode error')})"
+    return error["msg"]
+
+
+@app.exception_handler(RequestValidationError)
+async def _invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 naming each offending field and what it expects."""
+    detail = [{"loc": list(e["loc"]), "field": _field(e), "msg": _message(e), "type": e["type"]} for e in exc.errors()]
+    summary = "; ".join(f"{d['field']}: {d['msg']}" for d in detail[:5])
+    return JSONResponse(status_code=422, content={"error": summary, "detail": detail})
+
+
+@app.exception_handler(StarletteHTTPException)
+async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    """Every HTTP error answers the same ``{"error": ...}`` shape."""
+    return JSONResponse(
+        status_code=exc.status_code, content={"error": str(exc.detail), "detail": []}, headers=exc.headers
+    )
+
+
+def _invalid(field: str, message: str) -> RequestValidationError:
+    return RequestValidationError([{"loc": ("body", field), "msg": message, "type": "value_error"}])
+
+
+def registry_of(request: Request) -> ModelRegistry:
+    """The loaded models."""
+    return request.app.state.registry
+
+
+def settings_of(request: Request) -> Settings:
+    """The service settings."""
+    return request.app.state.settings
+
+
+def require_api_key(request: Request, settings: Settings = Depends(settings_of)) -> None:
+    """401 unless the request carries the configured key (constant-time comparison)."""
+    if settings.api_key is None:
+        return
+    given = request.headers.get("x-api-key") or ""
+    auth = request.headers.get("authorization") or ""
+    if not given and auth.lower().startswith("bearer "):
+        given = auth[7:].strip()
+    if not hmac.compare_digest(given.encode(), settings.api_key.get_secret_value().encode()):
+        raise HTTPException(401, "missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+
+
+@app.get("/healthz", tags=["health"])
+def healthz() -> dict:
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@app.get("/readyz", tags=["health"], responses={503: {"model": ErrorBody}})
+def readyz(registry: ModelRegistry = Depends(registry_of)):
+    """Readiness: at least one model is loaded."""
+    if not registry.models:
+        return JSONResponse(status_code=503, content={"error": "no model is loaded", "detail": []})
+    return {"status": "ready", "models": sorted(registry.models)}
+
+
+@app.get("/models", tags=["models"], response_model=ModelList)
+def list_models(registry: ModelRegistry = Depends(registry_of)) -> ModelList:
+    """The loaded model cards, the default model, and refused folders with the reason."""
+    cards = [registry.models[name].card.model_dump() | {"name": name} for name in sorted(registry.models)]
+    return ModelList(default=registry.default, models=cards, refused=registry.refused)
+
+
+@app.get("/models/{name}", tags=["models"], responses={404: {"model": ErrorBody}})
+def model_card(name: str, registry: ModelRegistry = Depends(registry_of)) -> dict:
+    """One model card (``model.json``)."""
+    if name not in registry.models:
+        raise HTTPException(404, f"unknown model {name!r}; loaded: {', '.join(sorted(registry.models)) or 'none'}")
+    return registry.models[name].card.model_dump() | {"name": name}
+
+
+@app.post(
+    "/act",
+    tags=["act"],
+    response_model=ActResponse,
+    response_model_exclude_none=True,
+    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
+    dependencies=[Depends(require_api_key)],
+)
+def act(
+    body: ActRequest,
+    registry: ModelRegistry = Depends(registry_of),
+    settings: Settings = Depends(settings_of),
+) -> ActResponse:
+    """Sample actions for one observation or a batch."""
+    name = body.model or registry.default
+    if name is None or name not in registry.models:
+        raise HTTPException(404, f"unknown model {name!r}; loaded: {', '.join(sorted(registry.models)) or 'none'}")
+    policy = registry.models[name]
+    steps = body.steps if body.steps is not None else policy.card.sampler.steps
+    candidates = body.candidates if body.candidates is not None else DEFAULT_CANDIDATES
+    if steps > settings.max_steps:
+        raise _invalid("steps", f"steps must be at most {settings.max_steps}, got {steps}")
+    if candidates > settings.max_candidates:
+        raise _invalid("candidates", f"candidates must be at most {settings.max_candidates}, got {candidates}")
+
+    single = body.observation is not None
+    field = "observation" if single else "observations"
+    rows = [body.observation] if single else body.observations
+    if len(rows) > settings.max_batch:
+        raise _invalid(field, f"a batch holds at most {settings.max_batch} observations, got {len(rows)}")
+    obs_dim = policy.card.obs_dim
+    for i, row in enumerate(rows):
+        if len(row) != obs_dim:
+            where = field if single else f"{field}.{i}"
+            raise _invalid(where, f"model {name} expects {obs_dim} numbers per observation, got {len(row)}")
+    with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused below
+        obs = np.asarray(rows, dtype=np.float32)
+    if not np.isfinite(obs).all():
+        raise _invalid(field, "observation values must be finite float32 numbers (|x| < 3.4e38)")
+
+    result = policy.act(obs, steps, candidates, body.deterministic, body.seed)
+    common = dict(model=name, steps=steps, candidates=candidates, deterministic=body.deterministic, nfe=result.nfe)
+    if single:
+        return ActResponse(**common, action=result.actions[0].tolist(), q_value=float(result.q_values[0]))
+    return ActResponse(**common, actions=result.actions.tolist(), q_values=result.q_values.tolist())

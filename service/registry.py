@@ -1,0 +1,56 @@
+"""The models being served: every model folder under the model dir, loaded once."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from model_format import CARD_FILE, ModelFolderError
+from service.policy import OnnxPolicy
+
+log = logging.getLogger("trfp.service")
+
+
+class ModelRegistry:
+    """Loaded policies by name, and the folders refused with the reason why."""
+
+    def __init__(self, model_dir: Path, threads: int, preferred_default: str):
+        self.model_dir, self.threads = Path(model_dir), threads
+        self.preferred_default = preferred_default
+        self.models: dict[str, OnnxPolicy] = {}
+        self.refused: dict[str, str] = {}
+
+    @property
+    def default(self) -> str | None:
+        """The configured default model if loaded, else the first by name."""
+        if self.preferred_default in self.models:
+            return self.preferred_default
+        return min(self.models) if self.models else None
+
+    def load_all(self) -> None:
+        """Load every folder holding a model card; a bad folder is logged and skipped."""
+        models, refused = {}, {}
+        folders = (
+            sorted(p for p in self.model_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
+            if self.model_dir.is_dir()
+            else []
+        )
+        if not self.model_dir.is_dir():
+            log.error("model dir %s does not exist; serving no models", self.model_dir)
+        for folder in folders:
+            if not (folder / CARD_FILE).exists():
+                continue
+            try:
+                policy = OnnxPolicy(folder, self.threads)
+            except ModelFolderError as exc:
+                refused[folder.name] = str(exc)
+            except Exception as exc:  # ONNX Runtime refusing a corrupt graph, say
+                refused[folder.name] = f"{folder}: cannot load ({type(exc).__name__}: {exc})"
+            else:
+                models[folder.name] = policy
+        for name, reason in refused.items():
+            log.error("refused model folder %s: %s", name, reason)
+        self.models, self.refused = models, refused
+        if self.models and self.preferred_default not in self.models:
+            log.warning("default model %r is not loaded; using %r", self.preferred_default, self.default)
+        log.info("serving %d model(s) from %s: %s", len(models), self.model_dir, ", ".join(sorted(models)) or "none")

@@ -1,0 +1,27 @@
+"""Service settings, read from ``TRFP_*`` environment variables (pydantic-settings)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# The models shipped with the repository: served with no configuration.
+SHIPPED_MODELS = Path(__file__).resolve().parent.parent / "models"
+
+
+class Settings(BaseSettings):
+    """Every setting of the service; each is the env variable ``TRFP_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="TRFP_", protected_namespaces=())
+
+    model_dir: Path = Field(SHIPPED_MODELS, description="folder of model folders to serve")
+    default_model: str = Field(
+        "InvertedPendulum-v5", description="model used when a request names none (else the first loaded)"
+    )
+    ort_threads: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per session")
+    max_batch: int = Field(1024, ge=1, description="most observations in one /act request")
+    max_steps: int = Field(32, ge=1, description="largest 'steps' a request may ask for")
+    max_candidates: int = Field(64, ge=1, description="largest 'candidates' a request may ask for")
+    api_key: SecretStr | None = Field(None, description="if set, /act needs this key (X-API-Key or Bearer)")

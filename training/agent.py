@@ -1,0 +1,194 @@
+"""The TRFP agent: networks, optimizers and one update in the order of Algorithm 1."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from model_format import SamplerSpec, transport_plan
+from training import losses
+from training.buffer import Batch
+from training.config import TrainConfig
+from training.flow import (
+    gradient_cut,
+    integrate,
+    select_actions,
+    squash,
+    squash_log_det,
+    standard_normal_log_prob,
+    stochastic_tail,
+)
+from training.networks import FlowActor, TwinCritic
+
+
+class TRFPAgent:
+    """Flow actor, twin critics with targets, and the temperature alpha.
+
+    The narrow interface the trainer uses: ``explore`` (the full stochastic hybrid
+    sampler), ``act`` (deterministic transport with Q-guided selection), ``update``.
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        obs_dim: int,
+        action_low: np.ndarray,
+        action_high: np.ndarray,
+        device: torch.device,
+    ):
+        self.config, self.device = config, device
+        self.obs_dim, self.act_dim = obs_dim, len(action_low)
+        low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
+        high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
+        self.action_scale, self.action_bias = (high - low) / 2.0, (high + low) / 2.0
+
+        hidden = tuple(config.hidden_sizes)
+        self.actor = FlowActor(obs_dim, self.act_dim, hidden).to(device)
+        self.critic = TwinCritic(obs_dim, self.act_dim, hidden).to(device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(np.log(config.init_alpha), dtype=torch.float32, device=device)
+        self.log_alpha.requires_grad_(True)
+        self.target_entropy = -float(self.act_dim) if config.target_entropy is None else config.target_entropy
+
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+
+        self.sampler = SamplerSpec(
+            steps=config.flow_steps,
+            tail=config.tail_steps,
+            solver=config.solver,
+            default_candidates=config.eval_candidates,
+        )
+        train_plan = transport_plan(config.flow_steps, self.sampler, stochastic=True)
+        cut = gradient_cut(config.flow_steps, config.tail_steps)
+        self.prefix_plan, self.tail_plan = train_plan[:cut], train_plan[cut:]
+        # Straightening times t ~ U[0, (K-L)/K]: the ODE prefix interval (Sec. 4.4).
+        self.prefix_end = (config.flow_steps - config.tail_steps) / config.flow_steps
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """The temperature exp(log_alpha)."""
+        return self.log_alpha.exp()
+
+    def _sample(
+        self, obs: torch.Tensor, u_cut: torch.Tensor, u0: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The tail of the hybrid sampler from the detached prefix state ``u_cut``.
+
+        Returns the action, its surrogate log-likelihood in action space
+        (log N(u0) + tail transitions - log|det d a / d u_K|), the end state u_K, and the
+        first tail velocity.
+        """
+        eps = torch.randn(len(self.tail_plan), *u_cut.shape, device=self.device)
+        u_end, tail_log_prob, first_velocity = stochastic_tail(self.actor, obs, u_cut, self.tail_plan, eps)
+        log_prob = standard_normal_log_prob(u0) + tail_log_prob - squash_log_det(u_end, self.action_scale)
+        return squash(u_end, self.action_scale, self.action_bias), log_prob, u_end, first_velocity
+
+    @torch.no_grad()
+    def explore(self, obs: np.ndarray) -> np.ndarray:
+        """One action from the full stochastic hybrid sampler (acting while training)."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        u0 = torch.randn(1, self.act_dim, device=self.device)
+        u_cut = integrate(self.actor, obs_t, u0, self.prefix_plan)
+        action, _, _, _ = self._sample(obs_t, u_cut, u0)
+        return action[0].cpu().numpy()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, n_steps: int, n_candidates: int) -> np.ndarray:
+        """Evaluation action (Sec. 4.5): tail dropped, ``n_steps`` of transport, best of N."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(-1, self.obs_dim)
+        noise = torch.randn(obs_t.shape[0], n_candidates, self.act_dim, device=self.device)
+        plan = transport_plan(n_steps, self.sampler, stochastic=False)
+        actions, _ = select_actions(self.actor, self.critic, obs_t, noise, plan, self.action_scale, self.action_bias)
+        return actions.cpu().numpy().reshape(np.shape(obs)[:-1] + (self.act_dim,))
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One TRFP update (Algorithm 1, lines 6-12); returns detached metrics."""
+        cfg, n = self.config, batch.obs.shape[0]
+
+        # The deterministic prefix of s (actor loss) and s' (critic target) in one pass;
+        # it carries no gradient (Sec. 4.3), and it is also the straightening target's
+        # prefix, so nothing is rolled out twice.
+        with torch.no_grad():
+            obs_both = torch.cat([batch.obs, batch.next_obs])
+            u0_both = torch.randn(2 * n, self.act_dim, device=self.device)
+            u_cut_both = integrate(self.actor, obs_both, u0_both, self.prefix_plan)
+            u0, next_u0 = u0_both[:n], u0_both[n:]
+            u_cut, next_u_cut = u_cut_both[:n], u_cut_both[n:]
+
+            # Critic target with the surrogate log-likelihood (line 7).
+            next_action, next_log_prob, _, _ = self._sample(batch.next_obs, next_u_cut, next_u0)
+            target = losses.soft_bellman_target(
+                batch.reward,
+                batch.terminated,
+                self.critic_target(batch.next_obs, next_action),
+                next_log_prob,
+                self.alpha,
+                cfg.gamma,
+            )
+
+        # Critics (line 7) and their targets (line 8).
+        critic_loss, metrics = losses.critic_loss(self.critic, batch.obs, batch.action, target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
+
+        # Actor: truncated RL loss through the tail (line 9) plus straightening (line 10).
+        action, log_prob, _, first_velocity = self._sample(batch.obs, u_cut, u0)
+        actor_loss = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(batch.obs, action, detach=True))
+        total = actor_loss
+        if cfg.straightening and cfg.fm_weight > 0:
+            with torch.no_grad():
+                # Noise-free rollout from the same u0: prefix (shared) + tail with eps = 0;
+                # its first tail step has the velocity the stochastic tail already used.
+                first = self.tail_plan[0]
+                u_target = u_cut + (first.t1 - first.t0) * first_velocity
+                u_target = integrate(self.actor, batch.obs, u_target, self.tail_plan[1:])
+            t = torch.rand(n, 1, device=self.device) * self.prefix_end
+            fm_loss = losses.straightening_loss(self.actor, batch.obs, u0, u_target, t)
+            total = total + cfg.fm_weight * fm_loss
+            metrics["fm_loss"] = fm_loss.detach()
+        self.actor_opt.zero_grad(set_to_none=True)
+        total.backward()
+        self.actor_opt.step()
+
+        # Temperature (line 12).
+        alpha_loss = losses.alpha_loss(self.log_alpha, log_prob, self.target_entropy)
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        metrics.update(
+            actor_loss=actor_loss.detach(),
+            alpha=self.alpha.detach(),
+            log_prob=log_prob.detach().mean(),
+        )
+        return metrics
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue training (networks, optimizers, alpha)."""
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Inverse of ``state_dict``."""
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])

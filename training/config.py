@@ -1,0 +1,140 @@
+"""Hyperparameters of a TRFP run: one documented dataclass, defaults from the paper.
+
+Every field is a command-line flag (``--hidden-sizes``, ``--flow-steps``, ...); the
+appendix table's values are the defaults unless noted otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+
+
+def _opt(default, help: str, **kw):  # noqa: A002 - mirrors argparse's name
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run. Saved as ``config.json`` in the run folder."""
+
+    env: str = _opt("Hopper-v5", "Gymnasium env id with a Box action space")
+    steps: int = _opt(1_000_000, "total env steps")
+    seed: int = _opt(0, "seed of torch, numpy, the env and the action space")
+    hidden_sizes: tuple[int, ...] = _opt(
+        (256, 256, 256), "hidden layer widths of actor and critics (appendix: 3x256 Mish)"
+    )
+    batch_size: int = _opt(256, "minibatch size (appendix: 256)")
+    buffer_size: int = _opt(1_000_000, "replay buffer capacity (appendix: 1e6)")
+    gamma: float = _opt(0.99, "discount factor (appendix: 0.99)")
+    actor_lr: float = _opt(3e-4, "actor learning rate (appendix: 3e-4)")
+    critic_lr: float = _opt(3e-4, "critic learning rate (appendix: 3e-4)")
+    alpha_lr: float = _opt(3e-4, "temperature learning rate (appendix: 3e-4)")
+    tau: float = _opt(0.005, "Polyak rate of the target critics (SAC's 0.005; not in the table)")
+    flow_steps: int = _opt(4, "K, flow steps of the hybrid sampler (appendix: 4)")
+    tail_steps: int = _opt(1, "L, stochastic tail steps, the last L of K (appendix: 1); 0 = tail off")
+    solver: str = _opt("heun", "ODE solver of the deterministic prefix", choices=("heun", "euler"))
+    fm_weight: float = _opt(0.1, "lambda_fm, weight of the flow straightening loss (appendix: 0.1)")
+    straightening: bool = _opt(True, "flow straightening regularization (ablation: --no-straightening)")
+    target_entropy: float | None = _opt(None, "alpha's entropy target (default -dim(A))")
+    init_alpha: float = _opt(1.0, "initial temperature alpha (SAC's 1.0; not in the table)")
+    learning_starts: int = _opt(5000, "uniform random actions before learning starts")
+    updates_per_step: int = _opt(1, "gradient updates per env step")
+    eval_every: int = _opt(5000, "env steps between evaluations")
+    eval_episodes: int = _opt(10, "episodes per evaluation protocol")
+    eval_candidates: int = _opt(4, "N, candidates of Q-guided selection at evaluation; 1 = off")
+    checkpoint_every: int = _opt(10000, "env steps between checkpoints (also at each exit)")
+    device: str = _opt("auto", "torch device", choices=("auto", "cpu", "cuda"))
+    threads: int = _opt(0, "torch intra-op threads (0 = torch's default)")
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the flag to change when a value is out of range."""
+        checks = [
+            (self.steps >= 1, "--steps must be at least 1"),
+            (self.flow_steps >= 1, "--flow-steps (K) must be at least 1"),
+            (self.tail_steps >= 0, "--tail-steps (L) must be 0 or more"),
+            (
+                self.tail_steps <= self.flow_steps,
+                f"--tail-steps (L={self.tail_steps}) must not exceed --flow-steps (K={self.flow_steps})",
+            ),
+            (len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1, "--hidden-sizes must be positive widths"),
+            (self.batch_size >= 1, "--batch-size must be at least 1"),
+            (self.buffer_size >= 1, "--buffer-size must be at least 1"),
+            (0.0 <= self.gamma <= 1.0, "--gamma must lie in [0, 1]"),
+            (0.0 < self.tau <= 1.0, "--tau must lie in (0, 1]"),
+            (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0, "learning rates must be positive"),
+            (self.fm_weight >= 0, "--fm-weight must be 0 or more"),
+            (self.init_alpha > 0, "--init-alpha must be positive"),
+            (self.learning_starts >= 0, "--learning-starts must be 0 or more"),
+            (self.updates_per_step >= 1, "--updates-per-step must be at least 1"),
+            (self.eval_every >= 1, "--eval-every must be at least 1"),
+            (self.eval_episodes >= 1, "--eval-episodes must be at least 1"),
+            (self.eval_candidates >= 1, "--eval-candidates must be at least 1"),
+            (self.checkpoint_every >= 1, "--checkpoint-every must be at least 1"),
+            (self.threads >= 0, "--threads must be 0 or more"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (tuples become lists)."""
+        out = dataclasses.asdict(self)
+        out["hidden_sizes"] = list(self.hidden_sizes)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        """Inverse of ``to_dict``; unknown keys are an error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown config keys: {sorted(unknown)}")
+        data = dict(data)
+        if "hidden_sizes" in data:
+            data["hidden_sizes"] = tuple(data["hidden_sizes"])
+        return cls(**data)
+
+
+# Fields that may change when a run is resumed; any other difference is refused.
+RESUMABLE_FIELDS = frozenset({"steps", "device", "threads"})
+
+
+def config_differences(saved: TrainConfig, asked: TrainConfig) -> list[str]:
+    """Names and values of fields that differ and may not differ on resume."""
+    a, b = saved.to_dict(), asked.to_dict()
+    return [
+        f"--{k.replace('_', '-')} (run has {a[k]!r}, asked {b[k]!r})"
+        for k in a
+        if k not in RESUMABLE_FIELDS and a[k] != b[k]
+    ]
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add one flag per ``TrainConfig`` field, with its help and default."""
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        hint, help_text = hints[f.name], f.metadata["help"]
+        kwargs: dict = {"default": f.default, "help": f"{help_text} (default: {f.default})"}
+        if "choices" in f.metadata:
+            kwargs["choices"] = f.metadata["choices"]
+        if hint is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+            kwargs["help"] = help_text
+        elif hint == tuple[int, ...]:
+            kwargs.update(type=int, nargs="+")
+        elif hint == float | None:
+            kwargs["type"] = float
+        else:
+            kwargs["type"] = hint
+        parser.add_argument(flag, **kwargs)
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Build a ``TrainConfig`` from parsed flags."""
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
+    values["hidden_sizes"] = tuple(values["hidden_sizes"])
+    return TrainConfig(**values)

@@ -1,0 +1,160 @@
+"""Export a trained run to a self-describing model folder.
+
+    python -m training.export RUN_DIR [--out models/NAME]
+
+Writes ``actor.onnx``, ``critic.onnx``, ``policy.onnx`` and ``model.json`` (see
+``model_format``) into a temporary folder and renames it into place, after checking
+that ONNX Runtime reproduces the PyTorch sampler on random inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model_format import (
+    ACTOR_FILE,
+    CRITIC_FILE,
+    POLICY_FILE,
+    ActionSpec,
+    EvalResult,
+    ModelCard,
+    SamplerSpec,
+    TimeEncoding,
+    TrainingInfo,
+    transport_plan,
+    write_model_folder,
+)
+from training.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint, load_config
+from training.config import TrainConfig
+from training.envs import UsageError
+from training.flow import select_actions
+from training.networks import TIME_FREQUENCIES, FlowActor, TwinCritic
+from training.onnx_graphs import actor_model, critic_model, policy_model
+
+PARITY_TOLERANCE = 1e-5
+
+
+def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig, dict]:
+    """Config and checkpoint of a run folder, refusing anything unfit to export."""
+    if not (run_dir / CONFIG_FILE).exists() or not (run_dir / CHECKPOINT_FILE).exists():
+        raise UsageError(f"{run_dir} is not a run folder with {CONFIG_FILE} and {CHECKPOINT_FILE}")
+    try:
+        config = load_config(run_dir)
+        state = load_checkpoint(run_dir)
+    except Exception as exc:  # a corrupt file: say which, never a traceback
+        raise UsageError(f"{run_dir}: cannot read the run ({type(exc).__name__}: {exc})") from None
+    if state.get("config") != config.to_dict():
+        raise UsageError(f"{run_dir}: {CHECKPOINT_FILE} was written with another config than {CONFIG_FILE}")
+    if not state.get("finished") and not allow_unfinished:
+        raise UsageError(
+            f"{run_dir}: the checkpoint is unfinished (step {state.get('step')} of {config.steps}); "
+            "finish the run with --resume, or pass --allow-unfinished"
+        )
+    return config, state
+
+
+def build_card(name: str, config: TrainConfig, state: dict) -> ModelCard:
+    """The model card of a run (file hashes are filled in when written)."""
+    return ModelCard(
+        name=name,
+        env_id=config.env,
+        obs_dim=state["obs_dim"],
+        act_dim=len(state["action_low"]),
+        action=ActionSpec(low=state["action_low"], high=state["action_high"]),
+        time_encoding=TimeEncoding(frequencies=list(TIME_FREQUENCIES)),
+        sampler=SamplerSpec(
+            steps=config.flow_steps,
+            tail=config.tail_steps,
+            solver=config.solver,
+            default_candidates=config.eval_candidates,
+        ),
+        training=TrainingInfo(
+            env_steps=state["step"],
+            seed=config.seed,
+            finished=bool(state["finished"]),
+            command=state.get("command", ""),
+            wall_time_s=round(float(state["wall_time_s"]), 1),
+            config=config.to_dict(),
+        ),
+        eval={k: EvalResult(**v) for k, v in state.get("last_eval", {}).items()},
+    )
+
+
+def build_networks(config: TrainConfig, state: dict) -> tuple[FlowActor, TwinCritic]:
+    """The actor and critics of a checkpoint, in eval mode on the CPU."""
+    obs_dim, act_dim = state["obs_dim"], len(state["action_low"])
+    actor = FlowActor(obs_dim, act_dim, tuple(config.hidden_sizes))
+    critic = TwinCritic(obs_dim, act_dim, tuple(config.hidden_sizes))
+    actor.load_state_dict(state["agent"]["actor"])
+    critic.load_state_dict(state["agent"]["critic"])
+    return actor.eval(), critic.eval()
+
+
+def check_parity(actor: FlowActor, critic: TwinCritic, card: ModelCard, models: dict[str, bytes]) -> float:
+    """Largest action difference between ``policy.onnx`` and PyTorch on random inputs."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(models[POLICY_FILE], providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    low, high = torch.tensor(card.action.low), torch.tensor(card.action.high)
+    worst = 0.0
+    for steps, candidates in ((1, 4), (card.sampler.steps, 4)):
+        obs = rng.standard_normal((3, card.obs_dim)).astype(np.float32)
+        noise = rng.standard_normal((3, candidates, card.act_dim)).astype(np.float32)
+        onnx_action, _ = session.run(None, {"obs": obs, "noise": noise, "steps": np.array(steps, np.int64)})
+        plan = transport_plan(steps, card.sampler, stochastic=False)
+        torch_action, _ = select_actions(
+            actor, critic, torch.from_numpy(obs), torch.from_numpy(noise), plan, (high - low) / 2, (high + low) / 2
+        )
+        worst = max(worst, float(np.abs(onnx_action - torch_action.numpy()).max()))
+    return worst
+
+
+def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> ModelCard:
+    """Export ``run_dir`` to the model folder ``out``; returns the written card."""
+    config, state = load_run(run_dir, allow_unfinished)
+    card = build_card(out.name, config, state)
+    actor, critic = build_networks(config, state)
+    metadata = {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(card.format_version)}
+    models = {
+        ACTOR_FILE: actor_model(actor, metadata),
+        CRITIC_FILE: critic_model(critic, card.obs_dim, card.act_dim, metadata),
+        POLICY_FILE: policy_model(actor, critic, card, metadata),
+    }
+    blobs = {name: model.SerializeToString() for name, model in models.items()}
+    gap = check_parity(actor, critic, card, blobs)
+    if gap > PARITY_TOLERANCE:
+        raise RuntimeError(f"policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
+    return write_model_folder(out, card, blobs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; user mistakes print one line and exit with code 2."""
+    parser = argparse.ArgumentParser(prog="python -m training.export", description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", type=Path, help="a run folder written by training.train")
+    parser.add_argument("--out", type=Path, default=None, help="model folder to write (default: models/ENV_ID)")
+    parser.add_argument(
+        "--allow-unfinished", action="store_true", help="export a checkpoint of a run that has not reached --steps"
+    )
+    args = parser.parse_args(argv)
+    try:
+        if args.out is None:
+            if not (args.run_dir / CONFIG_FILE).exists():
+                raise UsageError(f"{args.run_dir} is not a run folder (no {CONFIG_FILE})")
+            args.out = Path("models") / load_config(args.run_dir).env
+        card = export_run(args.run_dir, args.out, args.allow_unfinished)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sizes = ", ".join(f"{n} {(args.out / n).stat().st_size / 1e6:.2f} MB" for n in card.files)
+    print(f"wrote {args.out} ({sizes})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Networks: the flow actor v(s, u, t) with its sigma head, and the twin critics."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+# Log-sigma of the stochastic tail is squashed smoothly into this range (SAC-family code).
+LOG_SIGMA_MIN, LOG_SIGMA_MAX = -5.0, 2.0
+# Fourier frequencies of the time features: [t, sin(w t), cos(w t)] with w = pi * 2^j.
+TIME_FREQUENCIES = tuple(math.pi * 2.0**j for j in range(8))
+
+
+class _MishFunction(torch.autograd.Function):
+    """Mish with a hand-written backward: about 2x faster than eager ``F.mish`` on CPU.
+
+    With e = exp(x) and n = e (e + 2): tanh(softplus(x)) = n / (n + 2), so
+    mish(x) = x n / (n + 2) and mish'(x) = (n (n + 2) + 4 x e (e + 1)) / (n + 2)^2.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        e = torch.exp(torch.clamp(x, max=20.0))  # mish(x) == x in fp32 beyond 20
+        n = e * (e + 2.0)
+        ctx.save_for_backward(x, e, n)
+        return x * n / (n + 2.0)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        x, e, n = ctx.saved_tensors
+        d = n + 2.0
+        return grad * (n * d + 4.0 * x * e * (e + 1.0)) / (d * d)
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish activation, x * tanh(softplus(x))."""
+    return _MishFunction.apply(x)
+
+
+class Mish(nn.Module):
+    """Module wrapper of the fast ``mish``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply Mish elementwise."""
+        return mish(x)
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """Linear layers with Mish between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), Mish()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+def time_features(t: torch.Tensor) -> torch.Tensor:
+    """``t`` of shape [B, 1] -> [B, 1 + 2 * len(TIME_FREQUENCIES)] Fourier features.
+
+    A small MLP tells the few sampler times apart far better from these than from raw t.
+    """
+    w = torch.tensor(TIME_FREQUENCIES, dtype=t.dtype, device=t.device)
+    wt = t * w
+    return torch.cat([t, torch.sin(wt), torch.cos(wt)], dim=-1)
+
+
+class FlowActor(nn.Module):
+    """One time-conditioned network for both v_ode and v_sde (paper Sec. 4.1).
+
+    Input ``[obs, u, time_features(t)]``; output a velocity ``v`` and a noise scale
+    ``sigma`` for the stochastic tail. ``sigma`` is used only on tail steps; the
+    straightening loss shapes ``v`` on the prefix times and the RL loss the tail times.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.net = mlp(obs_dim + act_dim + 1 + 2 * len(TIME_FREQUENCIES), hidden, 2 * act_dim)
+
+    def forward(self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return ``(velocity, log_sigma)``; ``t`` is [B, 1]."""
+        out = self.net(torch.cat([obs, u, time_features(t)], dim=-1))
+        velocity, raw = out.split(self.act_dim, dim=-1)
+        log_sigma = LOG_SIGMA_MIN + 0.5 * (LOG_SIGMA_MAX - LOG_SIGMA_MIN) * (torch.tanh(raw) + 1.0)
+        return velocity, log_sigma
+
+
+class TwinCritic(nn.Module):
+    """Two Q networks evaluated as one batched network (one bmm per layer, not two).
+
+    Weights are stacked as [2, in, out]; ``forward`` returns [2, B] (q1, q2).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        sizes = (obs_dim + act_dim, *hidden, 1)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            # nn.Linear's default init, drawn independently for each of the two critics.
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """Q-values [2, B]; ``detach`` uses the weights as constants (actor loss)."""
+        x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if detach:
+                w, b = w.detach(), b.detach()
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = mish(x)
+        return x.squeeze(-1)

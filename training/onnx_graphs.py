@@ -1,0 +1,299 @@
+"""ONNX graphs of a trained TRFP model, built node by node from the PyTorch weights.
+
+Building the graphs by hand (instead of tracing) keeps them small and readable and lets
+``policy.onnx`` hold the sampler as an ONNX ``Loop`` with a runtime number of steps: the
+tracing exporters unroll Python loops. Three graphs:
+
+- ``actor``: ``(obs [B,D], u [B,A], t [B,1]) -> (velocity [B,A], sigma [B,A])``;
+- ``critic``: ``(obs [B,D], action [B,A]) -> (q1 [B], q2 [B])``;
+- ``policy``: ``(obs [B,D], noise [B,N,A], steps []) -> (action [B,A], q_value [B])``, the
+  deterministic sampler of ``model_format.transport_plan`` and Q-guided selection.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from model_format import ModelCard
+from training.networks import LOG_SIGMA_MAX, LOG_SIGMA_MIN, TIME_FREQUENCIES, FlowActor, TwinCritic
+
+OPSET = 18
+FLOAT = TensorProto.FLOAT
+
+
+class GraphBuilder:
+    """Collects nodes and initializers, with unique names."""
+
+    def __init__(self) -> None:
+        self.nodes: list[onnx.NodeProto] = []
+        self.initializers: list[onnx.TensorProto] = []
+        self._count = 0
+
+    def name(self, hint: str) -> str:
+        """A fresh value name."""
+        self._count += 1
+        return f"{hint}_{self._count}"
+
+    def const(self, hint: str, value: np.ndarray) -> str:
+        """An initializer holding ``value``."""
+        name = self.name(hint)
+        self.initializers.append(numpy_helper.from_array(np.asarray(value), name))
+        return name
+
+    def op(self, op_type: str, inputs: list[str], n_out: int = 1, **attrs) -> str | list[str]:
+        """Append a node; returns its output name (or names if ``n_out > 1``)."""
+        outs = [self.name(op_type.lower()) for _ in range(n_out)]
+        self.nodes.append(helper.make_node(op_type, inputs, outs, **attrs))
+        return outs[0] if n_out == 1 else outs
+
+    def sub(self) -> GraphBuilder:
+        """A builder for a subgraph: its own nodes, names continuing this builder's."""
+        child = GraphBuilder()
+        child._count = self._count + 100_000
+        child.initializers = self.initializers  # weights live in the main graph
+        self._count += 200_000
+        return child
+
+
+def _linear_layers(module) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [
+        (layer.weight.detach().cpu().numpy().astype(np.float32), layer.bias.detach().cpu().numpy().astype(np.float32))
+        for layer in module
+        if hasattr(layer, "weight")
+    ]
+
+
+class ActorWeights:
+    """The actor's weights as initializers, shared by every place the actor is called."""
+
+    def __init__(self, g: GraphBuilder, actor: FlowActor):
+        layers = _linear_layers(actor.net)
+        self.act_dim = actor.act_dim
+        self.freqs = g.const("time_freqs", np.array([TIME_FREQUENCIES], dtype=np.float32))
+        self.hidden = [(g.const("actor_w", w), g.const("actor_b", b)) for w, b in layers[:-1]]
+        w, b = layers[-1]
+        a = actor.act_dim
+        self.head_v = (g.const("actor_wv", w[:a]), g.const("actor_bv", b[:a]))
+        self._sigma_head = (w[a:], b[a:])  # made an initializer only where sigma is used
+
+    def trunk(self, g: GraphBuilder, obs: str, u: str, t: str) -> str:
+        """Hidden features of ``[obs, u, t, sin(w t), cos(w t)]`` (``FlowActor.forward``)."""
+        wt = g.op("Mul", [t, self.freqs])
+        x = g.op("Concat", [obs, u, t, g.op("Sin", [wt]), g.op("Cos", [wt])], axis=1)
+        for w, b in self.hidden:
+            x = g.op("Mish", [g.op("Gemm", [x, w, b], transB=1)])
+        return x
+
+    def velocity(self, g: GraphBuilder, obs: str, u: str, t: str) -> str:
+        """The velocity head only (deterministic transport needs no sigma)."""
+        return g.op("Gemm", [self.trunk(g, obs, u, t), *self.head_v], transB=1)
+
+    def velocity_sigma(self, g: GraphBuilder, obs: str, u: str, t: str) -> tuple[str, str]:
+        """Both heads; sigma = exp(log-sigma squashed into [LOG_SIGMA_MIN, LOG_SIGMA_MAX])."""
+        h = self.trunk(g, obs, u, t)
+        velocity = g.op("Gemm", [h, *self.head_v], transB=1)
+        w_s, b_s = self._sigma_head
+        raw = g.op("Gemm", [h, g.const("actor_ws", w_s), g.const("actor_bs", b_s)], transB=1)
+        half_range = g.const("half_range", np.array(0.5 * (LOG_SIGMA_MAX - LOG_SIGMA_MIN), np.float32))
+        low = g.const("log_sigma_min", np.array(LOG_SIGMA_MIN, np.float32))
+        one = g.const("one", np.array(1.0, np.float32))
+        log_sigma = g.op("Add", [low, g.op("Mul", [half_range, g.op("Add", [g.op("Tanh", [raw]), one])])])
+        return velocity, g.op("Exp", [log_sigma])
+
+
+class CriticWeights:
+    """The twin critics' weights as initializers."""
+
+    def __init__(self, g: GraphBuilder, critic: TwinCritic):
+        self.layers = [
+            [
+                (
+                    g.const(f"q{j + 1}_w", w.detach().cpu().numpy()[j]),
+                    g.const(f"q{j + 1}_b", b.detach().cpu().numpy()[j, 0]),
+                )
+                for w, b in zip(critic.weights, critic.biases)
+            ]
+            for j in range(2)
+        ]
+        self.flat = g.const("flat_shape", np.array([-1], dtype=np.int64))
+
+    def q_values(self, g: GraphBuilder, obs: str, action: str) -> tuple[str, str]:
+        """q1, q2 of shape [B]."""
+        x0 = g.op("Concat", [obs, action], axis=1)
+        outs = []
+        for layers in self.layers:
+            x = x0
+            for i, (w, b) in enumerate(layers):
+                x = g.op("Gemm", [x, w, b])  # weights stored [in, out]
+                if i < len(layers) - 1:
+                    x = g.op("Mish", [x])
+            outs.append(g.op("Reshape", [x, self.flat]))
+        return outs[0], outs[1]
+
+
+def _model(g: GraphBuilder, name: str, inputs, outputs, metadata: dict[str, str]) -> onnx.ModelProto:
+    graph = helper.make_graph(g.nodes, name, inputs, outputs, initializer=g.initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="trfp")
+    model.ir_version = 8  # widely supported by ONNX Runtime releases
+    helper.set_model_props(model, metadata)
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def _io(name: str, shape: list) -> onnx.ValueInfoProto:
+    return helper.make_tensor_value_info(name, FLOAT, shape)
+
+
+def actor_model(actor: FlowActor, metadata: dict[str, str]) -> onnx.ModelProto:
+    """One evaluation of the flow actor."""
+    g = GraphBuilder()
+    weights = ActorWeights(g, actor)
+    velocity, sigma = weights.velocity_sigma(g, "obs", "u", "t")
+    g.nodes.append(helper.make_node("Identity", [velocity], ["velocity"]))
+    g.nodes.append(helper.make_node("Identity", [sigma], ["sigma"]))
+    a, d = actor.act_dim, actor.obs_dim
+    return _model(
+        g,
+        "trfp_actor",
+        [_io("obs", ["batch", d]), _io("u", ["batch", a]), _io("t", ["batch", 1])],
+        [_io("velocity", ["batch", a]), _io("sigma", ["batch", a])],
+        metadata,
+    )
+
+
+def critic_model(critic: TwinCritic, obs_dim: int, act_dim: int, metadata: dict[str, str]) -> onnx.ModelProto:
+    """The twin critics."""
+    g = GraphBuilder()
+    q1, q2 = CriticWeights(g, critic).q_values(g, "obs", "action")
+    g.nodes.append(helper.make_node("Identity", [q1], ["q1"]))
+    g.nodes.append(helper.make_node("Identity", [q2], ["q2"]))
+    return _model(
+        g,
+        "trfp_critic",
+        [_io("obs", ["batch", obs_dim]), _io("action", ["batch", act_dim])],
+        [_io("q1", ["batch"]), _io("q2", ["batch"])],
+        metadata,
+    )
+
+
+def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata: dict[str, str]) -> onnx.ModelProto:
+    """Deterministic transport for a runtime number of steps, then Q-guided selection.
+
+    Step ``i`` of ``steps`` integrates from ``i/steps`` to ``(i+1)/steps``: a Heun step
+    when the solver is Heun and the step ends inside the ODE prefix, an Euler step
+    otherwise (the rule of ``model_format.transport_plan``). Candidate ``j`` of
+    observation ``b`` starts from ``noise[b, j]``; the action with the largest
+    min(q1, q2) is returned.
+    """
+    g = GraphBuilder()
+    a, d = card.act_dim, card.obs_dim
+    actor_w = ActorWeights(g, actor)
+    critic_w = CriticWeights(g, critic)
+    i64 = lambda hint, v: g.const(hint, np.array(v, dtype=np.int64))  # noqa: E731
+    f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
+
+    # Shapes: B, N and the flattened candidate batch B*N.
+    noise_shape = g.op("Shape", ["noise"])
+    b = g.op("Slice", [noise_shape, i64("s0", [0]), i64("s1", [1])])
+    n = g.op("Slice", [noise_shape, i64("s1b", [1]), i64("s2", [2])])
+    bn = g.op("Mul", [b, n])
+    obs_rep = g.op(
+        "Reshape",
+        [
+            g.op(
+                "Expand", [g.op("Unsqueeze", ["obs", i64("ax1", [1])]), g.op("Concat", [b, n, i64("d", [d])], axis=0)]
+            ),
+            g.op("Concat", [bn, i64("d2", [d])], axis=0),
+        ],
+    )
+    u0 = g.op("Reshape", ["noise", g.op("Concat", [bn, i64("a", [a])], axis=0)])
+    ones_col = g.op(
+        "ConstantOfShape",
+        [g.op("Concat", [bn, i64("one_i", [1])], axis=0)],
+        value=helper.make_tensor("v", FLOAT, [1], [1.0]),
+    )
+    steps_f = g.op("Cast", ["steps"], to=FLOAT)
+    dt = g.op("Div", [f32("one_f", 1.0), steps_f])
+    heun_solver = card.sampler.solver == "heun"
+    prefix_end = (card.sampler.steps - card.sampler.tail) / card.sampler.steps
+
+    # Loop body: (iteration, cond, u) -> (cond, u_next).
+    body = g.sub()
+    t0 = body.op("Mul", [body.op("Cast", ["iter"], to=FLOAT), dt])
+    t1 = body.op("Add", [t0, dt])
+    t0_col = body.op("Mul", [ones_col, t0])
+    t1_col = body.op("Mul", [ones_col, t1])
+    use_heun = body.op(
+        "And",
+        [
+            g.const("heun_solver", np.array(heun_solver)),
+            body.op("LessOrEqual", [t1, f32("prefix_end", prefix_end + 1e-6)]),
+        ],
+    )
+    heun = body.sub()
+    v0 = actor_w.velocity(heun, obs_rep, "u_in", t0_col)
+    u_pred = heun.op("Add", ["u_in", heun.op("Mul", [v0, dt])])
+    v1 = actor_w.velocity(heun, obs_rep, u_pred, t1_col)
+    heun.nodes.append(helper.make_node("Mul", [heun.op("Add", [v0, v1]), f32("half", 0.5)], ["v_heun"]))
+    euler = body.sub()
+    euler_v = actor_w.velocity(euler, obs_rep, "u_in", t0_col)
+    euler.nodes.append(helper.make_node("Identity", [euler_v], ["v_euler"]))
+    out_v = helper.make_tensor_value_info("v_heun", FLOAT, None)
+    out_e = helper.make_tensor_value_info("v_euler", FLOAT, None)
+    velocity = body.op(
+        "If",
+        [use_heun],
+        then_branch=helper.make_graph(heun.nodes, "heun_step", [], [out_v]),
+        else_branch=helper.make_graph(euler.nodes, "euler_step", [], [out_e]),
+    )
+    body.nodes.append(helper.make_node("Add", ["u_in", body.op("Mul", [velocity, dt])], ["u_out"]))
+    body.nodes.append(helper.make_node("Identity", ["cond_in"], ["cond_out"]))
+    body_graph = helper.make_graph(
+        body.nodes,
+        "transport_step",
+        [
+            helper.make_tensor_value_info("iter", TensorProto.INT64, []),
+            helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+            helper.make_tensor_value_info("u_in", FLOAT, None),
+        ],
+        [
+            helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+            helper.make_tensor_value_info("u_out", FLOAT, None),
+        ],
+    )
+    u_end = g.op("Loop", ["steps", "", u0], body=body_graph)
+
+    # Squash into the action box, score every candidate, keep the best per observation.
+    low, high = np.array(card.action.low, np.float32), np.array(card.action.high, np.float32)
+    actions = g.op(
+        "Add", [g.op("Mul", [g.op("Tanh", [u_end]), f32("scale", (high - low) / 2)]), f32("bias", (high + low) / 2)]
+    )
+    q1, q2 = critic_w.q_values(g, obs_rep, actions)
+    q = g.op("Reshape", [g.op("Min", [q1, q2]), g.op("Concat", [b, n], axis=0)])
+    best = g.op("ArgMax", [q], axis=1, keepdims=1)
+    g.nodes.append(helper.make_node("Reshape", [g.op("GatherElements", [q, best], axis=1), critic_w.flat], ["q_value"]))
+    actions_3d = g.op("Reshape", [actions, g.op("Concat", [b, n, i64("a3", [a])], axis=0)])
+    index = g.op(
+        "Expand",
+        [g.op("Unsqueeze", [best, i64("ax2", [2])]), g.op("Concat", [b, i64("one_j", [1]), i64("a4", [a])], axis=0)],
+    )
+    g.nodes.append(
+        helper.make_node(
+            "Reshape",
+            [g.op("GatherElements", [actions_3d, index], axis=1), g.op("Concat", [b, i64("a5", [a])], axis=0)],
+            ["action"],
+        )
+    )
+    return _model(
+        g,
+        "trfp_policy",
+        [
+            _io("obs", ["batch", d]),
+            _io("noise", ["batch", "candidates", a]),
+            helper.make_tensor_value_info("steps", TensorProto.INT64, []),
+        ],
+        [_io("action", ["batch", a]), _io("q_value", ["batch"])],
+        metadata,
+    )
