@@ -52,6 +52,8 @@ class TRFPAgent:
         self.log_alpha.requires_grad_(True)
         self.target_entropy = -float(self.act_dim) if config.target_entropy is None else config.target_entropy
 
+        self._online_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
@@ -136,23 +138,11 @@ class TRFPAgent:
         critic_loss.backward()
         self.critic_opt.step()
         with torch.no_grad():
-            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
+            torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
 
         # Actor: truncated RL loss through the tail (line 9) plus straightening (line 10).
-        action, log_prob, _, first_velocity = self._sample(batch.obs, u_cut, u0)
-        actor_loss = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(batch.obs, action, detach=True))
-        total = actor_loss
-        if cfg.straightening and cfg.fm_weight > 0:
-            with torch.no_grad():
-                # Noise-free rollout from the same u0: prefix (shared) + tail with eps = 0;
-                # its first tail step has the velocity the stochastic tail already used.
-                first = self.tail_plan[0]
-                u_target = u_cut + (first.t1 - first.t0) * first_velocity
-                u_target = integrate(self.actor, batch.obs, u_target, self.tail_plan[1:])
-            t = torch.rand(n, 1, device=self.device) * self.prefix_end
-            fm_loss = losses.straightening_loss(self.actor, batch.obs, u0, u_target, t)
-            total = total + cfg.fm_weight * fm_loss
-            metrics["fm_loss"] = fm_loss.detach()
+        total, log_prob, actor_metrics = self.actor_loss(batch.obs, u0, u_cut)
+        metrics.update(actor_metrics)
         self.actor_opt.zero_grad(set_to_none=True)
         total.backward()
         self.actor_opt.step()
@@ -163,12 +153,35 @@ class TRFPAgent:
         alpha_loss.backward()
         self.alpha_opt.step()
 
-        metrics.update(
-            actor_loss=actor_loss.detach(),
-            alpha=self.alpha.detach(),
-            log_prob=log_prob.detach().mean(),
-        )
+        metrics.update(alpha=self.alpha.detach(), log_prob=log_prob.detach().mean())
         return metrics
+
+    def actor_loss(
+        self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """L_total = L_trunc + lambda_fm L_fm (Eq. actor_total) from the prefix state ``u_cut``.
+
+        Returns the total loss, the surrogate log-likelihood of the sampled actions (for
+        alpha) and metrics.
+        """
+        cfg = self.config
+        u_cut = u_cut.detach()  # truncated gradient: nothing flows into the prefix (Sec. 4.3)
+        action, log_prob, _, first_velocity = self._sample(obs, u_cut, u0)
+        rl_loss = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(obs, action, detach=True))
+        metrics = {"actor_loss": rl_loss.detach()}
+        total = rl_loss
+        if cfg.straightening and cfg.fm_weight > 0:
+            with torch.no_grad():
+                # Noise-free rollout from the same u0: the prefix (shared) and the tail with
+                # eps = 0, whose first step has the velocity the stochastic tail just used.
+                first = self.tail_plan[0]
+                u_target = u_cut + (first.t1 - first.t0) * first_velocity
+                u_target = integrate(self.actor, obs, u_target, self.tail_plan[1:])
+            t = torch.rand(obs.shape[0], 1, device=self.device) * self.prefix_end
+            fm_loss = losses.straightening_loss(self.actor, obs, u0, u_target, t)
+            total = total + cfg.fm_weight * fm_loss
+            metrics["fm_loss"] = fm_loss.detach()
+        return total, log_prob, metrics
 
     def state_dict(self) -> dict:
         """Everything needed to continue training (networks, optimizers, alpha)."""

@@ -18,6 +18,9 @@ class Batch(NamedTuple):
     terminated: torch.Tensor
 
 
+FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+
+
 class ReplayBuffer:
     """A ring buffer of (s, a, r, s', terminated) with uniform sampling."""
 
@@ -48,21 +51,14 @@ class ReplayBuffer:
         return Batch(self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.terminated[idx])
 
     def state_dict(self) -> dict:
-        """The filled part of the buffer, for checkpoints."""
+        """The stored transitions, oldest first, for checkpoints."""
         n = self.size
-        return {
-            "obs": self.obs[:n].cpu(),
-            "action": self.action[:n].cpu(),
-            "reward": self.reward[:n].cpu(),
-            "next_obs": self.next_obs[:n].cpu(),
-            "terminated": self.terminated[:n].cpu(),
-            "position": self.position,
-            "size": n,
-        }
+        order = (torch.arange(n, device=self.device) + (self.position if n == self.capacity else 0)) % self.capacity
+        return {name: getattr(self, name)[order].cpu() for name in FIELDS} | {"size": n}
 
     def load_state_dict(self, state: dict) -> None:
-        """Inverse of ``state_dict``."""
-        n = state["size"]
-        for name in ("obs", "action", "reward", "next_obs", "terminated"):
-            getattr(self, name)[:n] = state[name].to(self.device)
-        self.position, self.size = state["position"], n
+        """Inverse of ``state_dict``; the capacity may differ (the newest are kept)."""
+        n = min(state["size"], self.capacity)
+        for name in FIELDS:
+            getattr(self, name)[:n] = state[name][state["size"] - n :].to(self.device)
+        self.size, self.position = n, n % self.capacity

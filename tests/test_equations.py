@@ -1,0 +1,316 @@
+"""Each equation of the method on its own."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import distributions as D
+
+from model_format import SamplerSpec, transport_plan
+from training import losses
+from training.agent import TRFPAgent
+from training.config import TrainConfig
+from training.flow import (
+    gradient_cut,
+    integrate,
+    select_actions,
+    squash,
+    squash_log_det,
+    standard_normal_log_prob,
+    step_velocity,
+    stochastic_tail,
+)
+from training.networks import FlowActor, TwinCritic, mish
+
+torch.manual_seed(0)
+
+
+class KnownField(torch.nn.Module):
+    """v(s, u, t) = 2t + 1 for every dimension, log-sigma fixed: u(1) = u(0) + 2."""
+
+    def __init__(self, log_sigma: float = -1.0):
+        super().__init__()
+        self.log_sigma = log_sigma
+
+    def forward(self, obs, u, t):
+        return (2.0 * t + 1.0).expand_as(u), torch.full_like(u, self.log_sigma)
+
+
+def test_standard_normal_log_prob_matches_torch_distributions():
+    x = torch.randn(5, 3)
+    expected = D.Normal(0.0, 1.0).log_prob(x).sum(-1)
+    torch.testing.assert_close(standard_normal_log_prob(x), expected)
+
+
+def test_tail_transition_log_density_matches_gaussian():
+    # Eq. surrogate_logp: log N(u_{k+1}; u_k + v dt, sigma^2 I) for one noisy step.
+    field = KnownField(log_sigma=-0.7)
+    plan = transport_plan(1, SamplerSpec(steps=1, tail=1, solver="euler", default_candidates=1), stochastic=True)
+    u = torch.randn(4, 2)
+    eps = torch.randn(1, 4, 2)
+    u_next, log_prob, _ = stochastic_tail(field, None, u, plan, eps)
+    mean = u + 1.0 * 1.0  # v(t=0) = 1, dt = 1
+    expected = D.Normal(mean, math.exp(-0.7)).log_prob(u_next).sum(-1)
+    torch.testing.assert_close(log_prob, expected)
+
+
+def test_squash_log_det_matches_tanh_transform_and_rescale():
+    u = torch.randn(6, 3) * 3
+    scale, bias = torch.tensor([1.0, 0.4, 2.0]), torch.tensor([0.0, 0.1, -1.0])
+    transform = D.ComposeTransform([D.TanhTransform(), D.AffineTransform(bias, scale)])
+    torch.testing.assert_close(squash(u, scale, bias), transform(u))
+    expected = transform.log_abs_det_jacobian(u, transform(u)).sum(-1)
+    torch.testing.assert_close(squash_log_det(u, scale), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_squash_log_det_is_finite_far_in_the_tails():
+    u = torch.tensor([[40.0, -40.0]])
+    assert torch.isfinite(squash_log_det(u, torch.ones(2))).all()
+
+
+def test_heun_step_is_exact_on_a_field_linear_in_time_and_euler_is_not():
+    field, u0 = KnownField(), torch.zeros(3, 2)
+    heun = SamplerSpec(steps=2, tail=0, solver="heun", default_candidates=1)
+    euler = SamplerSpec(steps=2, tail=0, solver="euler", default_candidates=1)
+    # Exact solution: u(1) = u(0) + integral_0^1 (2t + 1) dt = u(0) + 2.
+    torch.testing.assert_close(integrate(field, None, u0, transport_plan(2, heun, False)), u0 + 2.0)
+    u_euler = integrate(field, None, u0, transport_plan(2, euler, False))
+    torch.testing.assert_close(u_euler, u0 + 1.5)  # 0.5 * (1 + 2): the left-point error
+
+
+def test_heun_step_counts_two_evaluations():
+    calls = []
+
+    class Counting(KnownField):
+        def forward(self, obs, u, t):
+            calls.append(float(t[0]))
+            return super().forward(obs, u, t)
+
+    step = transport_plan(4, SamplerSpec(steps=4, tail=1, solver="heun", default_candidates=1), False)[0]
+    step_velocity(Counting(), None, torch.zeros(1, 2), step)
+    assert calls == [0.0, 0.25]
+
+
+def test_transport_plan_prefix_heun_tail_euler_and_one_step_euler():
+    spec = SamplerSpec(steps=4, tail=1, solver="heun", default_candidates=4)
+    train = transport_plan(4, spec, stochastic=True)
+    assert [s.second_order for s in train] == [True, True, True, False]
+    assert [s.noisy for s in train] == [False, False, False, True]
+    assert [s.noisy for s in transport_plan(4, spec, stochastic=False)] == [False] * 4
+    one = transport_plan(1, spec, stochastic=False)
+    assert len(one) == 1 and not one[0].second_order and (one[0].t0, one[0].t1) == (0.0, 1.0)
+    assert gradient_cut(4, 1) == 3 and gradient_cut(4, 0) == 3 and gradient_cut(4, 2) == 2
+
+
+def test_mish_matches_torch_and_its_gradient_is_right():
+    x = torch.linspace(-30, 30, 2001, dtype=torch.float64, requires_grad=True)
+    torch.testing.assert_close(mish(x), F.mish(x))
+    assert torch.autograd.gradcheck(mish, (torch.randn(20, dtype=torch.float64, requires_grad=True),))
+
+
+def test_twin_critic_equals_two_separate_networks():
+    critic = TwinCritic(3, 2, (8, 8))
+    obs, act = torch.randn(5, 3), torch.randn(5, 2)
+    q = critic(obs, act)
+    for j in range(2):
+        x = torch.cat([obs, act], -1)
+        for i, (w, b) in enumerate(zip(critic.weights, critic.biases)):
+            x = x @ w[j] + b[j, 0]
+            if i < len(critic.weights) - 1:
+                x = F.mish(x)
+        torch.testing.assert_close(q[j], x.squeeze(-1), atol=1e-5, rtol=1e-5)
+
+
+def test_soft_bellman_target():
+    y = losses.soft_bellman_target(
+        reward=torch.tensor([1.0, 2.0]),
+        terminated=torch.tensor([0.0, 1.0]),
+        next_q=torch.tensor([[5.0, 7.0], [4.0, 9.0]]),
+        next_log_prob=torch.tensor([-2.0, 3.0]),
+        alpha=torch.tensor(0.5),
+        gamma=0.9,
+    )
+    # Row 0: 1 + 0.9 * (min(5, 4) - 0.5 * -2) = 5.5; row 1 is terminal: 2.
+    torch.testing.assert_close(y, torch.tensor([5.5, 2.0]))
+
+
+def test_critic_loss_is_the_sum_of_both_mean_squared_residuals():
+    critic = TwinCritic(2, 1, (4,))
+    obs, act, target = torch.randn(6, 2), torch.randn(6, 1), torch.randn(6)
+    loss, _ = losses.critic_loss(critic, obs, act, target)
+    q = critic(obs, act)
+    torch.testing.assert_close(loss, F.mse_loss(q[0], target) + F.mse_loss(q[1], target))
+
+
+def test_alpha_loss_raises_alpha_when_entropy_is_below_target():
+    log_alpha = torch.zeros((), requires_grad=True)
+    # Entropy -log_prob = -1 below the target 0 -> alpha must grow.
+    losses.alpha_loss(log_alpha, torch.full((8,), 1.0), target_entropy=0.0).backward()
+    assert log_alpha.grad < 0  # gradient descent increases log_alpha
+    log_alpha.grad = None
+    losses.alpha_loss(log_alpha, torch.full((8,), -5.0), target_entropy=0.0).backward()
+    assert log_alpha.grad > 0
+
+
+def test_straightening_loss_target_and_interpolation():
+    u0, u_tg = torch.randn(5, 2), torch.randn(5, 2, requires_grad=True)
+    t = torch.rand(5, 1)
+    seen = {}
+
+    class Constant(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.c = torch.nn.Parameter(torch.zeros(2))
+
+        def forward(self, obs, x, t):
+            seen["x"], seen["t"] = x, t
+            return self.c.expand_as(x), torch.zeros_like(x)
+
+    actor = Constant()
+    loss = losses.straightening_loss(actor, None, u0, u_tg, t)
+    torch.testing.assert_close(seen["x"], t * u_tg.detach() + (1 - t) * u0)
+    torch.testing.assert_close(loss, (u_tg.detach() - u0).pow(2).sum(-1).mean())
+    loss.backward()
+    assert u_tg.grad is None  # the target is a constant (stop-gradient)
+    assert actor.c.grad is not None
+
+
+def _agent(**overrides) -> TRFPAgent:
+    config = TrainConfig(hidden_sizes=(16, 16), **overrides)
+    return TRFPAgent(config, 3, torch.full((2,), -2.0).numpy(), torch.full((2,), 2.0).numpy(), torch.device("cpu"))
+
+
+def test_rl_loss_gives_no_gradient_to_the_prefix():
+    agent = _agent(straightening=False)
+    obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
+    prefix_input = u0.clone().requires_grad_(True)
+    u_cut = integrate(agent.actor, obs, prefix_input, agent.prefix_plan)  # built *with* a graph
+    assert u_cut.requires_grad
+    torch.manual_seed(1)
+    agent.actor_loss(obs, u0, u_cut)[0].backward()
+    assert prefix_input.grad is None  # nothing flowed back into the prefix computation
+    truncated = [p.grad.clone() for p in agent.actor.parameters()]
+    agent.actor.zero_grad()
+    torch.manual_seed(1)
+    agent.actor_loss(obs, u0, u_cut.detach())[0].backward()
+    for grad, param in zip(truncated, agent.actor.parameters()):
+        torch.testing.assert_close(grad, param.grad)
+
+
+def test_rl_loss_gradient_only_comes_from_tail_evaluations():
+    agent = _agent(straightening=False)
+    times = []
+    forward = agent.actor.forward
+
+    def record(obs, u, t):
+        if torch.is_grad_enabled():
+            times.append(round(float(t[0]), 4))
+        return forward(obs, u, t)
+
+    agent.actor.forward = record
+    obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
+    with torch.no_grad():
+        u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
+    times.clear()
+    agent.actor_loss(obs, u0, u_cut)
+    assert times == [0.75]  # K=4, L=1: only the tail step at t_3 carries gradient
+
+
+def test_straightening_target_is_the_noise_free_rollout():
+    agent = _agent()
+    obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
+    captured = {}
+    original = losses.straightening_loss
+
+    def spy(actor, obs_, u0_, u_target, t):
+        captured["u_target"], captured["t"] = u_target, t
+        return original(actor, obs_, u0_, u_target, t)
+
+    losses.straightening_loss = spy
+    try:
+        with torch.no_grad():
+            u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
+        agent.actor_loss(obs, u0, u_cut)
+    finally:
+        losses.straightening_loss = original
+    with torch.no_grad():
+        full = integrate(agent.actor, obs, u0, agent.prefix_plan + agent.tail_plan)  # eps = 0 everywhere
+    torch.testing.assert_close(captured["u_target"], full)
+    assert captured["t"].min() >= 0 and captured["t"].max() <= 0.75
+
+
+def test_surrogate_log_prob_is_prior_plus_tail_minus_squash():
+    agent = _agent()
+    obs, u0 = torch.randn(4, 3), torch.randn(4, 2)
+    with torch.no_grad():
+        u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
+        torch.manual_seed(3)
+        action, log_prob, u_end, velocity = agent._sample(obs, u_cut, u0)
+        _, log_sigma = agent.actor(obs, u_cut, torch.full((4, 1), 0.75))
+        eps = (u_end - u_cut - 0.25 * velocity) / log_sigma.exp()
+    expected = (
+        D.Normal(0.0, 1.0).log_prob(u0).sum(-1)
+        + D.Normal(u_cut + 0.25 * velocity, log_sigma.exp()).log_prob(u_end).sum(-1)
+        - squash_log_det(u_end, agent.action_scale)
+    )
+    torch.testing.assert_close(log_prob, expected, atol=1e-4, rtol=1e-4)
+    assert eps.abs().max() < 10
+    assert (action.abs() <= 2.0).all()
+
+
+def test_tail_off_ablation_still_trains_the_actor():
+    agent = _agent(tail_steps=0, straightening=False)
+    obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
+    with torch.no_grad():
+        u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
+    agent.actor_loss(obs, u0, u_cut)[0].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
+
+
+def test_q_guided_selection_keeps_the_candidate_with_the_best_min_q():
+    actor, critic = FlowActor(3, 2, (8,)), TwinCritic(3, 2, (8,))
+    obs, noise = torch.randn(4, 3), torch.randn(4, 5, 2)
+    plan = transport_plan(2, SamplerSpec(steps=4, tail=1, solver="heun", default_candidates=5), False)
+    scale, bias = torch.ones(2), torch.zeros(2)
+    chosen, best_q = select_actions(actor, critic, obs, noise, plan, scale, bias)
+    with torch.no_grad():
+        for b in range(4):
+            cands = squash(integrate(actor, obs[b : b + 1].expand(5, 3), noise[b], plan), scale, bias)
+            q = critic(obs[b : b + 1].expand(5, 3), cands).min(0).values
+            torch.testing.assert_close(chosen[b], cands[q.argmax()], atol=1e-6, rtol=1e-5)
+            torch.testing.assert_close(best_q[b], q.max(), atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("tail", [0, 1, 2])
+def test_update_runs_and_changes_every_network(tail):
+    agent = _agent(tail_steps=tail, batch_size=16)
+    from training.buffer import ReplayBuffer
+
+    buffer = ReplayBuffer(64, 3, 2, torch.device("cpu"))
+    for _ in range(64):
+        buffer.add(torch.randn(3).numpy(), torch.rand(2).numpy(), 1.0, torch.randn(3).numpy(), False)
+    before = [p.clone() for p in agent.actor.parameters()] + [p.clone() for p in agent.critic.parameters()]
+    alpha_before = float(agent.alpha.detach())
+    metrics = agent.update(buffer.sample(16))
+    after = list(agent.actor.parameters()) + list(agent.critic.parameters())
+    assert all(not torch.equal(a, b) for a, b in zip(before, after))
+    assert float(agent.alpha.detach()) != alpha_before
+    assert all(torch.isfinite(v) for v in metrics.values())
+
+
+def test_replay_buffer_checkpoint_keeps_order_across_capacities():
+    from training.buffer import ReplayBuffer
+
+    small = ReplayBuffer(3, 1, 1, torch.device("cpu"))
+    for i in range(5):  # wraps: holds 2, 3, 4
+        small.add([i], [0.0], float(i), [i], False)
+    bigger = ReplayBuffer(10, 1, 1, torch.device("cpu"))
+    bigger.load_state_dict(small.state_dict())
+    bigger.add([5], [0.0], 5.0, [5], False)
+    assert bigger.reward[: bigger.size].tolist() == [2.0, 3.0, 4.0, 5.0]
+    tiny = ReplayBuffer(2, 1, 1, torch.device("cpu"))
+    tiny.load_state_dict(small.state_dict())
+    assert tiny.reward.tolist() == [3.0, 4.0] and tiny.position == 0

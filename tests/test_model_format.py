@@ -1,0 +1,96 @@
+"""The model folder contract: card schema, hashes, atomic writes, shipped models."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import onnx
+import pytest
+
+from model_format import (
+    CARD_FILE,
+    ONNX_FILES,
+    ModelCard,
+    ModelFolderError,
+    load_card,
+    read_card,
+    write_model_folder,
+)
+
+SHIPPED = Path(__file__).resolve().parent.parent / "models"
+
+
+def test_card_round_trips_and_files_match(tiny_model):
+    card = load_card(tiny_model)
+    assert card.env_id == "MultiGoal-v0" and card.obs_dim == 2 and card.act_dim == 2
+    assert set(card.files) == set(ONNX_FILES)
+    assert {"standard", "one_step"} <= set(card.eval)
+    assert card.training.command.startswith("python -m training.train")
+    assert ModelCard.model_validate_json(card.model_dump_json()) == card
+
+
+def test_folder_holds_only_the_card_and_onnx_files(tiny_model):
+    # No pickles: every file is JSON or a loadable ONNX model.
+    names = sorted(p.name for p in tiny_model.iterdir())
+    assert names == sorted([CARD_FILE, *ONNX_FILES])
+    json.loads((tiny_model / CARD_FILE).read_text())
+    for name in ONNX_FILES:
+        onnx.checker.check_model(onnx.load(str(tiny_model / name)))
+
+
+def test_changed_file_fails_the_sha256_check(model_dir):
+    folder = model_dir / "MultiGoal-v0"
+    data = bytearray((folder / "actor.onnx").read_bytes())
+    data[-1] ^= 0xFF
+    (folder / "actor.onnx").write_bytes(bytes(data))
+    with pytest.raises(ModelFolderError, match="actor.onnx does not match the sha256"):
+        load_card(folder)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda c: c.update(format_version=99), "format_version 99 is not supported"),
+        (lambda c: c["action"].update(low=[0.0]), "act_dim values"),
+        (lambda c: c["sampler"].update(tail=9), "tail L=9 exceeds steps K=4"),
+        (lambda c: c.update(unexpected=1), "unexpected"),
+        (lambda c: c.pop("obs_dim"), "obs_dim"),
+    ],
+)
+def test_invalid_card_names_what_is_wrong(model_dir, change, message):
+    path = model_dir / "MultiGoal-v0" / CARD_FILE
+    card = json.loads(path.read_text())
+    change(card)
+    path.write_text(json.dumps(card))
+    with pytest.raises(ModelFolderError, match=message):
+        read_card(path.parent)
+
+
+def test_card_that_is_not_json_is_refused(model_dir):
+    (model_dir / "MultiGoal-v0" / CARD_FILE).write_text("{not json")
+    with pytest.raises(ModelFolderError, match="not readable JSON"):
+        read_card(model_dir / "MultiGoal-v0")
+
+
+def test_write_replaces_a_folder_only_when_complete(tiny_model, tmp_path):
+    card = read_card(tiny_model)
+    blobs = {n: (tiny_model / n).read_bytes() for n in ONNX_FILES}
+    dest = tmp_path / "m"
+    write_model_folder(dest, card, blobs)
+    assert load_card(dest) == card
+    # A failing write leaves the old folder untouched and no temporary folder behind.
+    with pytest.raises(ValueError, match="missing ONNX files"):
+        write_model_folder(dest, card, {"actor.onnx": b"x"})
+    assert load_card(dest) == card
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+
+
+@pytest.mark.parametrize("folder", sorted(p for p in SHIPPED.iterdir() if p.is_dir()) if SHIPPED.is_dir() else [])
+def test_shipped_models_are_valid_and_trained(folder):
+    card = load_card(folder)
+    assert card.name == folder.name == card.env_id
+    assert card.training.finished and card.training.command.startswith("python -m training.train")
+    assert {"standard", "one_step"} <= set(card.eval)
+    for name in ONNX_FILES:
+        assert (folder / name).stat().st_size < 2_000_000

@@ -1,0 +1,144 @@
+"""The real training command line with tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import PYTHON, REPO, TINY, run_module
+from training.checkpoint import load_checkpoint, read_metrics
+from training.config import TrainConfig
+from training.envs import make_env, run_episodes
+
+VARYING = {"wall_time_s", "env_steps_per_s", "updates_per_s"}  # timings differ run to run
+
+
+def test_tiny_run_writes_a_complete_run_folder(tiny_run):
+    assert {"config.json", "metrics.csv", "checkpoint.pt", "tb"} <= {p.name for p in tiny_run.iterdir()}
+    rows = read_metrics(tiny_run)
+    assert [int(r["step"]) for r in rows] == [200, 400]
+    assert float(rows[-1]["critic_loss"]) > 0 and rows[-1]["standard_return_mean"]
+    state = load_checkpoint(tiny_run)
+    assert state["finished"] and state["step"] == 400 and state["buffer"]["size"] == 400
+    assert TrainConfig.from_dict(json.loads((tiny_run / "config.json").read_text())).hidden_sizes == (32, 32)
+    assert any((tiny_run / "tb").iterdir())
+
+
+def test_help_lists_every_hyperparameter():
+    out = run_module("training.train", "--help", check=True).stdout
+    for flag in [
+        "--hidden-sizes", "--batch-size", "--learning-starts", "--eval-every", "--eval-episodes", "--device",
+        "--resume", "--flow-steps", "--tail-steps", "--solver", "--fm-weight", "--no-straightening",
+        "--eval-candidates", "--gamma", "--buffer-size", "--actor-lr", "--critic-lr", "--alpha-lr",
+        "--target-entropy", "--tau",
+    ]:  # fmt: skip
+        assert flag in out, flag
+
+
+def test_same_seed_gives_the_same_numbers(tmp_path):
+    rows = []
+    for name in ("a", "b"):
+        run_module("training.train", *TINY, "--seed", "3", "--threads", "1", "--out", str(tmp_path / name), check=True)
+        rows.append([{k: v for k, v in r.items() if k not in VARYING} for r in read_metrics(tmp_path / name)])
+    assert rows[0] == rows[1]
+
+
+def test_resume_continues_the_run_with_its_buffer(tmp_path):
+    out = str(tmp_path / "run")
+    run_module("training.train", *TINY, "--steps", "200", "--out", out, check=True)
+    first = load_checkpoint(tmp_path / "run")
+    assert first["step"] == 200 and first["finished"]
+    run_module("training.train", *TINY, "--steps", "400", "--out", out, "--resume", check=True)
+    state = load_checkpoint(tmp_path / "run")
+    assert state["step"] == 400 and state["buffer"]["size"] == 400
+    torch.testing.assert_close(state["buffer"]["obs"][:200], first["buffer"]["obs"])
+    assert [int(r["step"]) for r in read_metrics(tmp_path / "run")] == [200, 400]
+
+
+def test_sigterm_writes_a_checkpoint_and_resume_finishes(tmp_path):
+    out = tmp_path / "run"
+    args = [*TINY, "--steps", "100000", "--checkpoint-every", "100", "--out", str(out)]
+    proc = subprocess.Popen([PYTHON, "-m", "training.train", *args], cwd=REPO, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not (out / "checkpoint.pt").exists() and time.time() < deadline:
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM
+    assert "continue with --resume" in err
+    state = load_checkpoint(out)
+    assert not state["finished"] and 100 <= state["step"] < 100000
+    finish = state["step"] + 50
+    args = [*TINY, "--steps", str(finish), "--checkpoint-every", "100", "--out", str(out), "--resume"]
+    run_module("training.train", *args, check=True)
+    assert load_checkpoint(out)["step"] == finish
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "NoSuchEnv-v0"], "unknown or unusable env id 'NoSuchEnv-v0'"),
+        (["--env", "CartPole-v1"], "Discrete action space; TRFP needs a continuous Box"),
+        (["--flow-steps", "0"], "--flow-steps (K) must be at least 1"),
+        (["--tail-steps", "5"], "--tail-steps (L=5) must not exceed --flow-steps (K=4)"),
+        (["--batch-size", "0"], "--batch-size must be at least 1"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, message):
+    out = tmp_path / "run"
+    proc = run_module("training.train", *TINY, *args, "--out", str(out))
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"error: {proc.stderr.strip()[7:]}"]
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_resume_with_another_config_is_refused_and_changes_nothing(tiny_run):
+    before = {p.name: p.stat().st_mtime_ns for p in tiny_run.iterdir()}
+    proc = run_module("training.train", *TINY, "--gamma", "0.9", "--out", str(tiny_run), "--resume")
+    assert proc.returncode == 2
+    assert "was run with another config; change back --gamma (run has 0.99, asked 0.9)" in proc.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in tiny_run.iterdir()} == before
+
+
+def test_existing_run_folder_needs_resume(tiny_run):
+    proc = run_module("training.train", *TINY, "--out", str(tiny_run))
+    assert proc.returncode == 2 and "pass --resume" in proc.stderr
+
+
+def test_multigoal_passes_gymnasiums_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_env("MultiGoal-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    # Walking straight to the goal at (5, 0) reaches it and ends the episode with the bonus.
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
+    assert terminated and info["goal"] == 0
+
+
+def test_short_run_beats_a_random_policy_by_a_clear_margin(tmp_path):
+    out = tmp_path / "ip"
+    args = [
+        "--env", "InvertedPendulum-v5", "--steps", "3000", "--learning-starts", "1000", "--eval-every", "3000",
+        "--eval-episodes", "5", "--hidden-sizes", "64", "64", "--batch-size", "128", "--threads", "1",
+        "--seed", "0", "--out", str(out),
+    ]  # fmt: skip
+    run_module("training.train", *args, check=True, timeout=400)
+    final = read_metrics(out)[-1]
+    env = make_env("InvertedPendulum-v5", seed=0)
+    random_return = np.mean([e.ret for e in run_episodes(env, lambda o: env.action_space.sample(), 20, seed=100_000)])
+    for protocol in ("standard", "one_step"):
+        trained = float(final[f"{protocol}_return_mean"])
+        assert trained > 3 * random_return + 20, (protocol, trained, random_return)
