@@ -81,6 +81,7 @@ class OnnxPolicy:
         self.policy = ort.InferenceSession(str(self.folder / POLICY_FILE), options, providers=providers)
         low = np.asarray(self.card.action.low, np.float32)
         high = np.asarray(self.card.action.high, np.float32)
+        self.low, self.high = low, high
         self.scale, self.bias = (high - low) / 2, (high + low) / 2
 
     @property
@@ -133,7 +134,7 @@ class OnnxPolicy:
             if step.noisy:
                 u = u + sigma * tail_noise[k].reshape(batch * n_cand, act_dim)
                 k += 1
-        actions = np.tanh(u) * self.scale + self.bias
+        actions = np.clip(np.tanh(u) * self.scale + self.bias, self.low, self.high)
         q1, q2 = self.critic.run(None, {"obs": obs_rep, "action": actions.astype(np.float32)})
         q = np.minimum(q1, q2).reshape(batch, n_cand)
         best = q.argmax(axis=1)

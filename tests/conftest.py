@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
+import socket
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
+
+import httpx
 
 import pytest
 
@@ -21,9 +28,7 @@ TINY = [
 
 def run_module(module: str, *args: str, timeout: float = 300, check: bool = False) -> subprocess.CompletedProcess:
     """Run ``python -m module args`` from the repository root, as a user would."""
-    proc = subprocess.run(
-        [PYTHON, "-m", module, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
-    )
+    proc = subprocess.run([PYTHON, "-m", module, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"{module} {args} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
@@ -53,3 +58,40 @@ def model_dir(tiny_model, tmp_path) -> Path:
     target.mkdir()
     shutil.copytree(tiny_model, target / tiny_model.name)
     return target
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def serve(model_dir: Path, **env: str) -> Iterator[str]:
+    """A real ``uvicorn service.app:app`` on 127.0.0.1 serving ``model_dir``; yields its URL."""
+    port = free_port()
+    environ = os.environ | {"TRFP_MODEL_DIR": str(model_dir)} | env
+    proc = subprocess.Popen(
+        [PYTHON, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=REPO,
+        env=environ,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.time() > deadline or proc.poll() is not None:
+                raise AssertionError("the server did not become ready")
+            time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)

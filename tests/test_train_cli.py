@@ -142,3 +142,12 @@ def test_short_run_beats_a_random_policy_by_a_clear_margin(tmp_path):
     for protocol in ("standard", "one_step"):
         trained = float(final[f"{protocol}_return_mean"])
         assert trained > 3 * random_return + 20, (protocol, trained, random_return)
+
+
+def test_plot_draws_learning_curves(tiny_run, tmp_path):
+    out = tmp_path / "curves.png"
+    proc = run_module("training.plot", str(tiny_run), str(tiny_run / "metrics.csv"), "--out", str(out), check=True)
+    assert "wrote" in proc.stdout and out.stat().st_size > 10_000
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = run_module("training.plot", str(tmp_path), "--out", str(tmp_path / "x.png"))
+    assert bad.returncode == 2 and "has no metrics.csv" in bad.stderr

@@ -32,11 +32,12 @@ from model_format import (
 from training.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint, load_config
 from training.config import TrainConfig
 from training.envs import UsageError
-from training.flow import select_actions
+from training.flow import score_candidates
 from training.networks import TIME_FREQUENCIES, FlowActor, TwinCritic
 from training.onnx_graphs import actor_model, critic_model, policy_model
 
 PARITY_TOLERANCE = 1e-5
+TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
 
 
 def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig, dict]:
@@ -95,6 +96,18 @@ def build_networks(config: TrainConfig, state: dict) -> tuple[FlowActor, TwinCri
     return actor.eval(), critic.eval()
 
 
+def parity_gap(chosen: np.ndarray, candidates: np.ndarray, scores: np.ndarray) -> float:
+    """How far ``chosen`` [B, A] is from PyTorch's choice among ``candidates`` [B, N, A].
+
+    Candidates whose scores tie with the best within float32 rounding count as the
+    best: either runtime may round such a tie its own way.
+    """
+    best = scores.max(axis=1, keepdims=True)
+    near_best = scores >= best - TIE_TOLERANCE * (1.0 + np.abs(best))
+    distance = np.abs(candidates - chosen[:, None, :]).max(axis=2)
+    return float(np.where(near_best, distance, np.inf).min(axis=1).max())
+
+
 def check_parity(actor: FlowActor, critic: TwinCritic, card: ModelCard, models: dict[str, bytes]) -> float:
     """Largest action difference between ``policy.onnx`` and PyTorch on random inputs."""
     import onnxruntime as ort
@@ -104,14 +117,14 @@ def check_parity(actor: FlowActor, critic: TwinCritic, card: ModelCard, models: 
     low, high = torch.tensor(card.action.low), torch.tensor(card.action.high)
     worst = 0.0
     for steps, candidates in ((1, 4), (card.sampler.steps, 4)):
-        obs = rng.standard_normal((3, card.obs_dim)).astype(np.float32)
-        noise = rng.standard_normal((3, candidates, card.act_dim)).astype(np.float32)
+        obs = rng.standard_normal((8, card.obs_dim)).astype(np.float32)
+        noise = rng.standard_normal((8, candidates, card.act_dim)).astype(np.float32)
         onnx_action, _ = session.run(None, {"obs": obs, "noise": noise, "steps": np.array(steps, np.int64)})
         plan = transport_plan(steps, card.sampler, stochastic=False)
-        torch_action, _ = select_actions(
+        actions, scores = score_candidates(
             actor, critic, torch.from_numpy(obs), torch.from_numpy(noise), plan, (high - low) / 2, (high + low) / 2
         )
-        worst = max(worst, float(np.abs(onnx_action - torch_action.numpy()).max()))
+        worst = max(worst, parity_gap(onnx_action, actions.numpy(), scores.numpy()))
     return worst
 
 

@@ -95,7 +95,7 @@ def gradient_cut(n_steps: int, tail: int) -> int:
 
 
 @torch.no_grad()
-def select_actions(
+def score_candidates(
     actor: FlowActor,
     critic: TwinCritic,
     obs: torch.Tensor,
@@ -105,11 +105,10 @@ def select_actions(
     bias: torch.Tensor,
     tail_noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Q-guided selection (Sec. 4.5): N candidates per observation, keep the best.
+    """All N candidates per observation and their scores min(q1, q2).
 
     ``obs`` [B, D], ``noise`` [B, N, A] (the candidates' u0). Noisy steps in ``steps``
-    take ``tail_noise`` [n_noisy, B, N, A]. Candidates are scored by min(q1, q2).
-    Returns actions [B, A] and their scores [B].
+    take ``tail_noise`` [n_noisy, B, N, A]. Returns actions [B, N, A] and scores [B, N].
     """
     batch, n_cand, act_dim = noise.shape
     obs_rep = obs.repeat_interleave(n_cand, dim=0)
@@ -120,8 +119,25 @@ def select_actions(
         u = u + (step.t1 - step.t0) * velocity
         if step.noisy:
             u = u + log_sigma.exp() * next(noisy)
-    actions = squash(u, scale, bias)
+    actions = torch.clamp(squash(u, scale, bias), bias - scale, bias + scale)  # rounding stays in the box
     q = critic(obs_rep, actions).min(dim=0).values.view(batch, n_cand)
+    return actions.view(batch, n_cand, act_dim), q
+
+
+def select_actions(
+    actor: FlowActor,
+    critic: TwinCritic,
+    obs: torch.Tensor,
+    noise: torch.Tensor,
+    steps: list[Step],
+    scale: torch.Tensor,
+    bias: torch.Tensor,
+    tail_noise: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Q-guided selection (Sec. 4.5): of N candidates per observation, keep the best.
+
+    Arguments as ``score_candidates``; returns actions [B, A] and their scores [B].
+    """
+    actions, q = score_candidates(actor, critic, obs, noise, steps, scale, bias, tail_noise)
     best_q, best = q.max(dim=1)
-    chosen = actions.view(batch, n_cand, act_dim)[torch.arange(batch), best]
-    return chosen, best_q
+    return actions[torch.arange(actions.shape[0]), best], best_q

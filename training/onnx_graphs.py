@@ -270,6 +270,8 @@ def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata
     actions = g.op(
         "Add", [g.op("Mul", [g.op("Tanh", [u_end]), f32("scale", (high - low) / 2)]), f32("bias", (high + low) / 2)]
     )
+    # ONNX Runtime's Tanh can overshoot 1 by a few ulp: clip so actions never leave the box.
+    actions = g.op("Max", [g.op("Min", [actions, f32("high", high)]), f32("low", low)])
     q1, q2 = critic_w.q_values(g, obs_rep, actions)
     q = g.op("Reshape", [g.op("Min", [q1, q2]), g.op("Concat", [b, n], axis=0)])
     best = g.op("ArgMax", [q], axis=1, keepdims=1)

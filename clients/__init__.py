@@ -1,0 +1,1 @@
+"""Clients of the trfp policy service: ``RemotePolicy`` and Gymnasium helpers (no torch)."""

@@ -1,0 +1,169 @@
+"""Evaluate a served TRFP policy on a Gymnasium env.
+
+    python clients/eval.py --env Walker2d-v5 [--url http://127.0.0.1:8000] [--episodes 10]
+
+Prints the mean and std of the return, episode lengths, and the client-side latency of
+``/act`` (p50, p99) with the NFE per action; ``--json`` prints one JSON object instead.
+Needs only httpx, numpy and gymnasium.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections import Counter
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+
+from clients.remote import RemotePolicy, RemotePolicyError
+
+
+class EvalError(Exception):
+    """A user-facing failure: printed on one line, exit code 2."""
+
+
+def make_env(env_id: str, num_envs: int, record_video: Path | None):
+    """The env (or vector env) to evaluate on, with a clear error for unknown ids."""
+    import gymnasium as gym
+
+    try:
+        import training  # noqa: F401  (registers MultiGoal-v0; imports no torch)
+    except ImportError:
+        pass
+    from clients.rollout import make_vector_env
+
+    try:
+        if num_envs > 1:
+            return make_vector_env(env_id, num_envs)
+        if record_video is None:
+            return gym.make(env_id)
+        try:
+            env = gym.make(env_id, render_mode="rgb_array")
+        except TypeError:
+            raise EvalError(f"{env_id} cannot render frames (no rgb_array render mode); drop --record-video") from None
+        return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
+    except gym.error.Error as exc:
+        raise EvalError(f"unknown or unusable env id {env_id!r} ({exc})") from None
+    except (ImportError, gym.error.DependencyNotInstalled) as exc:
+        raise EvalError(f"env {env_id!r} needs a package that is not installed ({exc})") from None
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    """Run the episodes and summarise them."""
+    from tqdm import tqdm
+
+    from clients.rollout import run_episodes, run_vector_episodes
+
+    env = make_env(args.env, args.num_envs, args.record_video)
+    try:
+        with RemotePolicy(
+            args.url,
+            model=args.model or args.env,
+            steps=args.steps,
+            candidates=args.candidates,
+            deterministic=not args.stochastic,
+            api_key=args.api_key,
+            env=env,
+        ) as policy:
+            with tqdm(total=args.episodes, desc=f"{policy.model} @ {args.url}", unit="ep", file=sys.stderr) as bar:
+
+                def progress(result):
+                    bar.update(1)
+                    bar.set_postfix(ret=f"{result.ret:.1f}")
+
+                runner = run_vector_episodes if args.num_envs > 1 else run_episodes
+                results = runner(env, policy, args.episodes, args.seed, on_episode=progress)
+            latencies_ms = np.array(policy.latencies_s) * 1e3
+            card, nfe, served = policy.card, policy.nfe, policy.served
+    finally:
+        env.close()
+    returns = np.array([r.ret for r in results])
+    lengths = np.array([r.length for r in results])
+    summary = {
+        "env": args.env,
+        "model": card["name"],
+        "url": args.url,
+        "episodes": len(results),
+        "seed": args.seed,
+        "steps": served["steps"],
+        "candidates": served["candidates"],
+        "deterministic": not args.stochastic,
+        "nfe": nfe,
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "length_mean": float(lengths.mean()),
+        "returns": returns.round(3).tolist(),
+        "lengths": lengths.tolist(),
+        "act_requests": int(latencies_ms.size),
+        "latency_ms_p50": float(np.percentile(latencies_ms, 50)),
+        "latency_ms_p99": float(np.percentile(latencies_ms, 99)),
+    }
+    if args.env == "MultiGoal-v0":
+        counts = Counter(r.goal for r in results)
+        summary["goals_reached"] = {str(g): counts.get(g, 0) for g in range(4)} | {"none": counts.get(-1, 0)}
+    if args.record_video is not None:
+        summary["videos"] = sorted(str(p) for p in args.record_video.glob("*.mp4"))
+    return summary
+
+
+def print_summary(s: dict) -> None:
+    """Human-readable report."""
+    print(f"{s['model']} on {s['env']}: {s['episodes']} episodes, seed {s['seed']}")
+    mode = "deterministic" if s["deterministic"] else "stochastic"
+    print(f"  sampler   K={s['steps']} N={s['candidates']} {mode}, NFE {s['nfe']} per action")
+    print(f"  return    {s['return_mean']:.1f} +- {s['return_std']:.1f}")
+    print(f"  length    {s['length_mean']:.1f} (min {min(s['lengths'])}, max {max(s['lengths'])})")
+    print(f"  /act      p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms over {s['act_requests']} calls")
+    if "goals_reached" in s:
+        print("  goals     " + ", ".join(f"{g}: {n}" for g, n in s["goals_reached"].items()))
+    if s.get("videos"):
+        print(f"  videos    {len(s['videos'])} in {Path(s['videos'][0]).parent}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line."""
+    p = argparse.ArgumentParser(prog="python clients/eval.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", required=True, help="Gymnasium env id, e.g. Walker2d-v5")
+    p.add_argument("--url", default=os.environ.get("TRFP_URL", "http://127.0.0.1:8000"), help="service URL")
+    p.add_argument("--model", default=None, help="model name (default: the env id)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes to run")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--steps", type=int, default=None, help="K transport steps (default: the model's)")
+    p.add_argument("--candidates", type=int, default=None, help="N candidates (default: the service's)")
+    p.add_argument("--stochastic", action="store_true", help="sample the full hybrid sampler (tail on)")
+    p.add_argument("--num-envs", type=int, default=1, help="sub-envs of a vector env (one /act per step)")
+    p.add_argument("--api-key", default=os.environ.get("TRFP_API_KEY"), help="API key (or TRFP_API_KEY)")
+    p.add_argument("--record-video", type=Path, default=None, metavar="DIR", help="write an mp4 per episode")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: one clear line and exit code 2 on any user-facing failure."""
+    args = build_parser().parse_args(argv)
+    try:
+        if args.episodes < 1 or args.num_envs < 1:
+            raise EvalError("--episodes and --num-envs must be at least 1")
+        if args.record_video is not None:
+            if args.num_envs > 1:
+                raise EvalError("--record-video works with --num-envs 1")
+            os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
+        summary = evaluate(args)
+    except (EvalError, RemotePolicyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print_summary(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

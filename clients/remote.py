@@ -1,0 +1,132 @@
+"""``RemotePolicy``: a served TRFP policy behind one keep-alive HTTP connection.
+
+Needs only httpx and numpy::
+
+    with RemotePolicy("http://127.0.0.1:8000", model="Walker2d-v5", env=env) as policy:
+        action = policy.predict(obs)
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import httpx
+import numpy as np
+
+
+class RemotePolicyError(Exception):
+    """The service could not be reached, refused the request, or does not fit the env."""
+
+
+class RemotePolicy:
+    """Actions from a trfp policy service; one HTTP connection, reused for every call.
+
+    ``model=None`` uses the service's default model. ``steps``/``candidates``
+    ``None`` use the service's defaults. When ``env`` (a Gymnasium env or vector env)
+    is given, its observation and action sizes are checked against the model card.
+    Client-side latencies of ``/act`` are kept in ``latencies_s``.
+    """
+
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        model: str | None = None,
+        steps: int | None = None,
+        candidates: int | None = None,
+        deterministic: bool = True,
+        api_key: str | None = None,
+        env: Any = None,
+        timeout_s: float = 10.0,
+    ):
+        self.url = url.rstrip("/")
+        self.steps, self.candidates, self.deterministic = steps, candidates, deterministic
+        headers = {"x-api-key": api_key} if api_key else {}
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout_s)
+        self.latencies_s: list[float] = []
+        self.nfe: int | None = None  # as the service reported for the last /act
+        self.served: dict = {}  # steps, candidates and deterministic the service last used
+        try:
+            if model is None:
+                model = self._get("/models")["default"]
+                if model is None:
+                    raise RemotePolicyError(f"the service at {self.url} has no model loaded")
+            self.card: dict = self._get(f"/models/{model}")
+        except BaseException:
+            self._http.close()
+            raise
+        self.model = model
+        self.obs_dim, self.act_dim = int(self.card["obs_dim"]), int(self.card["act_dim"])
+        if env is not None:
+            self.check_env(env)
+
+    def check_env(self, env: Any) -> None:
+        """Raise ``RemotePolicyError`` unless ``env``'s sizes match the model's."""
+        obs_space = getattr(env, "single_observation_space", env.observation_space)
+        act_space = getattr(env, "single_action_space", env.action_space)
+        env_obs, env_act = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
+        if (env_obs, env_act) != (self.obs_dim, self.act_dim):
+            raise RemotePolicyError(
+                f"model {self.model} (trained on {self.card.get('env_id')}) takes {self.obs_dim} observation "
+                f"values and gives {self.act_dim} actions, but the env has {env_obs} and {env_act}"
+            )
+
+    def predict(self, obs: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """The action for one observation."""
+        body = self._act({"observation": np.asarray(obs, np.float64).ravel().tolist()}, seed)
+        return np.asarray(body["action"], np.float32)
+
+    def predict_batch(self, obs_batch: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """Actions for a batch [B, obs_dim] in one request."""
+        rows = np.asarray(obs_batch, np.float64).reshape(len(obs_batch), -1).tolist()
+        return np.asarray(self._act({"observations": rows}, seed)["actions"], np.float32)
+
+    def close(self) -> None:
+        """Close the HTTP connection."""
+        self._http.close()
+
+    def __enter__(self) -> RemotePolicy:
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+    def _act(self, body: dict, seed: int | None) -> dict:
+        body["model"] = self.model
+        body["deterministic"] = self.deterministic
+        for key, value in (("steps", self.steps), ("candidates", self.candidates), ("seed", seed)):
+            if value is not None:
+                body[key] = value
+        started = time.perf_counter()
+        reply = self._request("POST", "/act", json=body)
+        self.latencies_s.append(time.perf_counter() - started)
+        self.nfe = reply.get("nfe")
+        self.served = {k: reply.get(k) for k in ("steps", "candidates", "deterministic")}
+        return reply
+
+    def _get(self, path: str) -> dict:
+        return self._request("GET", path)
+
+    def _request(self, method: str, path: str, **kwargs) -> dict:
+        try:
+            response = self._http.request(method, path, **kwargs)
+        except httpx.ConnectError:
+            raise RemotePolicyError(f"cannot reach the policy service at {self.url} (is it running?)") from None
+        except httpx.TimeoutException:
+            raise RemotePolicyError(f"the policy service at {self.url} did not answer in time") from None
+        except httpx.HTTPError as exc:
+            raise RemotePolicyError(f"request to {self.url}{path} failed: {exc}") from None
+        try:
+            body = response.json()
+        except ValueError:
+            body = None
+        if response.status_code == 200 and isinstance(body, dict):
+            return body
+        message = body.get("error") if isinstance(body, dict) else None
+        if response.status_code == 401:
+            raise RemotePolicyError(f"the service refused the API key (401): {message or 'unauthorized'}")
+        if message is None:
+            raise RemotePolicyError(
+                f"{self.url}{path} answered {response.status_code} and is not a trfp policy service (wrong URL?)"
+            )
+        raise RemotePolicyError(f"{self.url}{path} answered {response.status_code}: {message}")

@@ -1,0 +1,188 @@
+"""Clients against a real uvicorn server on 127.0.0.1, run as a user would."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from clients.remote import RemotePolicy, RemotePolicyError
+from clients.rollout import make_vector_env, run_episodes, run_vector_episodes
+from tests.conftest import REPO, free_port, serve
+
+SHIPPED = REPO / "models"
+EVAL = [sys.executable, str(REPO / "clients" / "eval.py")]
+
+
+@pytest.fixture(scope="module")
+def server(tiny_model, tmp_path_factory):
+    """Serves the tiny MultiGoal-v0 model and, when shipped, InvertedPendulum-v5."""
+    models = tmp_path_factory.mktemp("served")
+    shutil.copytree(tiny_model, models / tiny_model.name)
+    if (SHIPPED / "InvertedPendulum-v5").is_dir():
+        shutil.copytree(SHIPPED / "InvertedPendulum-v5", models / "InvertedPendulum-v5")
+    with serve(models) as url:
+        yield url
+
+
+def eval_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*EVAL, *args], cwd=REPO, capture_output=True, text=True, timeout=300)
+
+
+def test_eval_cli_multigoal_reports_returns_latency_and_goals(server):
+    proc = eval_cli("--env", "MultiGoal-v0", "--url", server, "--episodes", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["episodes"] == 3 and len(summary["returns"]) == 3
+    assert summary["nfe"] == 7 * 4 and summary["steps"] == 4 and summary["candidates"] == 4
+    assert summary["latency_ms_p50"] > 0 and summary["latency_ms_p99"] >= summary["latency_ms_p50"]
+    assert sum(summary["goals_reached"].values()) == 3
+    assert summary["act_requests"] == sum(summary["lengths"])
+
+
+def test_eval_cli_human_output_with_options(server):
+    args = ["--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--steps", "1", "--candidates", "2"]
+    proc = eval_cli(*args, "--stochastic", "--num-envs", "2")
+    assert proc.returncode == 0, proc.stderr
+    assert "K=1 N=2 stochastic, NFE 2 per action" in proc.stdout
+    assert "return" in proc.stdout and "p50" in proc.stdout and "goals" in proc.stdout
+
+
+@pytest.mark.skipif(not (SHIPPED / "InvertedPendulum-v5").is_dir(), reason="no shipped InvertedPendulum-v5")
+def test_eval_cli_shipped_mujoco_model(server):
+    proc = eval_cli("--env", "InvertedPendulum-v5", "--url", server, "--episodes", "2", "--steps", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["return_mean"] == pytest.approx(1000.0)
+
+
+class NotOurs(BaseHTTPRequestHandler):
+    """A web server that is not a trfp service."""
+
+    def do_GET(self):  # noqa: N802 - the stdlib's name
+        self.send_response(404)
+        self.send_header("content-type", "text/html")
+        self.end_headers()
+        self.wfile.write(b"<html>nothing here</html>")
+
+    def log_message(self, *_args):
+        pass
+
+
+def test_eval_cli_errors_are_one_line_and_exit_2(server, model_dir):
+    other = HTTPServer(("127.0.0.1", free_port()), NotOurs)
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    cases = [
+        (["--env", "MultiGoal-v0", "--url", f"http://127.0.0.1:{free_port()}"], "cannot reach the policy service"),
+        (["--env", "MultiGoal-v0", "--url", f"http://127.0.0.1:{other.server_port}"], "not a trfp policy service"),
+        (["--env", "MultiGoal-v0", "--url", server, "--model", "nope"], "unknown model 'nope'"),
+        (["--env", "NoSuchEnv-v0", "--url", server], "unknown or unusable env id 'NoSuchEnv-v0'"),
+        (["--env", "Hopper-v5", "--url", server, "--model", "MultiGoal-v0"], "takes 2 observation values"),
+    ]
+    try:
+        for args, words in cases:
+            proc = eval_cli(*args, "--episodes", "1")
+            assert proc.returncode == 2, (args, proc.stderr)
+            lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+            assert len(lines) == 1 and words in lines[0], proc.stderr
+            assert "Traceback" not in proc.stderr
+    finally:
+        other.shutdown()
+    with serve(model_dir, TRFP_API_KEY="k") as url:
+        proc = eval_cli("--env", "MultiGoal-v0", "--url", url, "--episodes", "1")
+        assert proc.returncode == 2 and "refused the API key (401)" in proc.stderr
+        ok = eval_cli("--env", "MultiGoal-v0", "--url", url, "--episodes", "1", "--api-key", "k")
+        assert ok.returncode == 0, ok.stderr
+
+
+def test_remote_policy_predict_and_batch(server):
+    import training  # noqa: F401
+
+    env = gym.make("MultiGoal-v0")
+    with RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3, env=env) as policy:
+        action = policy.predict(np.zeros(2))
+        assert action.shape == (2,) and policy.nfe == (2 + 1) * 3
+        batch = policy.predict_batch(np.zeros((5, 2)), seed=1)
+        assert batch.shape == (5, 2) and (np.abs(batch) <= 1).all()
+        first = policy.predict(np.zeros(2), seed=1)
+        np.testing.assert_allclose(first, batch[0])
+        results = run_episodes(env, policy, 2, seed=0)
+        assert len(results) == 2 and all(r.length >= 1 for r in results)
+    with pytest.raises(RemotePolicyError, match="takes 2 observation values"):
+        RemotePolicy(server, model="MultiGoal-v0", env=gym.make("Hopper-v5"))
+
+
+def test_vector_env_one_request_per_step(server):
+    import training  # noqa: F401
+
+    envs = make_vector_env("MultiGoal-v0", 3)
+    with RemotePolicy(server, model="MultiGoal-v0", env=envs) as policy:
+        results = run_vector_episodes(envs, policy, 5, seed=0)
+        steps = max(r.length for r in results)
+        assert len(results) == 5
+        assert len(policy.latencies_s) >= steps  # one /act per vector step, not per sub-env
+        assert len(policy.latencies_s) < sum(r.length for r in results)
+    envs.close()
+
+
+def test_curl_example(server):
+    proc = subprocess.run(
+        ["bash", str(REPO / "clients/examples/act.sh"), server, "MultiGoal-v0", "[0.5, -0.5]"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert len(json.loads(proc.stdout)["action"]) == 2
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
+def test_node_example(server):
+    proc = subprocess.run(
+        ["node", str(REPO / "clients/examples/act.mjs"), server, "MultiGoal-v0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    body = json.loads(proc.stdout)
+    assert body["model"] == "MultiGoal-v0" and len(body["action"]) == 2
+
+
+def test_record_video_of_an_env_that_cannot_render_is_refused(server, tmp_path):
+    videos = tmp_path / "videos"
+    proc = eval_cli("--env", "MultiGoal-v0", "--url", server, "--episodes", "1", "--record-video", str(videos))
+    assert proc.returncode == 2 and "cannot render frames" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.skipif(not (SHIPPED / "InvertedPendulum-v5").is_dir(), reason="no shipped InvertedPendulum-v5")
+def test_record_video_writes_an_mp4(server, tmp_path):
+    videos = tmp_path / "videos"
+    args = ["--env", "InvertedPendulum-v5", "--url", server, "--episodes", "1", "--steps", "1", "--json"]
+    proc = eval_cli(*args, "--record-video", str(videos))
+    if proc.returncode == 2 and "render" in proc.stderr.lower():
+        pytest.skip(f"no headless OpenGL here: {proc.stderr.strip()}")
+    assert proc.returncode == 0, proc.stderr
+    (video,) = json.loads(proc.stdout)["videos"]
+    assert Path(video).stat().st_size > 1000
+
+
+def test_clients_import_no_torch_and_no_onnxruntime():
+    script = (
+        "import sys; sys.modules['torch'] = None; sys.modules['onnxruntime'] = None\n"
+        "import clients.remote, clients.rollout, clients.eval\n"
+        "print('ok')"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_examples_exist():
+    assert Path(REPO / "clients/examples/act.sh").stat().st_mode & 0o111

@@ -1,0 +1,141 @@
+"""ONNX export: parity with PyTorch, refusals, sizes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model_format import read_card, transport_plan
+from service.policy import OnnxPolicy
+from tests.conftest import run_module
+from training.checkpoint import load_checkpoint, load_config, save_checkpoint
+from training.export import build_networks, export_run, parity_gap
+from training.flow import score_candidates
+
+
+@pytest.fixture(scope="module")
+def torch_and_onnx(tiny_run, tiny_model):
+    actor, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run))
+    return actor, critic, OnnxPolicy(tiny_model)
+
+
+def _torch_candidates(actor, critic, policy, obs, noise, plan, tail_noise=None):
+    low, high = torch.tensor(policy.card.action.low), torch.tensor(policy.card.action.high)
+    actions, scores = score_candidates(
+        actor,
+        critic,
+        torch.from_numpy(obs),
+        torch.from_numpy(noise),
+        plan,
+        (high - low) / 2,
+        (high + low) / 2,
+        None if tail_noise is None else torch.from_numpy(tail_noise),
+    )
+    return actions.numpy(), scores.numpy()
+
+
+@pytest.mark.parametrize("steps", [1, 2, 4, 8])
+@pytest.mark.parametrize("candidates", [1, 4, 16])
+def test_onnx_matches_pytorch(torch_and_onnx, steps, candidates):
+    actor, critic, policy = torch_and_onnx
+    rng = np.random.default_rng(steps * 100 + candidates)
+    obs = (rng.standard_normal((5, 2)) * 3).astype(np.float32)
+    noise = rng.standard_normal((5, candidates, 2)).astype(np.float32)
+    plan = transport_plan(steps, policy.card.sampler, stochastic=False)
+    cands, scores = _torch_candidates(actor, critic, policy, obs, noise, plan)
+    # policy.onnx: the whole sampler in one ONNX Runtime call.
+    action, q = policy.policy.run(None, {"obs": obs, "noise": noise, "steps": np.array(steps, np.int64)})
+    assert parity_gap(action, cands, scores) <= 1e-5
+    np.testing.assert_allclose(q, scores.max(axis=1), atol=1e-4, rtol=1e-5)
+    # actor.onnx driven step by step in numpy.
+    stepped, stepped_q = policy.sample_with_step_graph(obs, noise, plan)
+    assert parity_gap(stepped, cands, scores) <= 1e-5
+    np.testing.assert_allclose(stepped_q, scores.max(axis=1), atol=1e-4, rtol=1e-5)
+
+
+def test_parity_gap_tolerates_only_ties():
+    cands = np.array([[[0.0, 0.0], [1.0, 1.0]]])
+    assert parity_gap(np.array([[1.0, 1.0]]), cands, np.array([[-5.0, -4.0]])) == 0.0
+    assert parity_gap(np.array([[0.0, 0.0]]), cands, np.array([[-5.0, -4.0]])) == 1.0  # not a tie
+    assert parity_gap(np.array([[0.0, 0.0]]), cands, np.array([[-4.00001, -4.0]])) == 0.0  # a float32 tie
+
+
+def test_stochastic_sampler_matches_pytorch(torch_and_onnx):
+    actor, critic, policy = torch_and_onnx
+    rng = np.random.default_rng(7)
+    obs = rng.standard_normal((3, 2)).astype(np.float32)
+    noise = rng.standard_normal((3, 4, 2)).astype(np.float32)
+    plan = transport_plan(4, policy.card.sampler, stochastic=True)
+    tail = rng.standard_normal((1, 3, 4, 2)).astype(np.float32)
+    cands, scores = _torch_candidates(actor, critic, policy, obs, noise, plan, tail)
+    actions, _ = policy.sample_with_step_graph(obs, noise, plan, tail)
+    assert parity_gap(actions, cands, scores) <= 1e-5
+
+
+def test_card_records_the_run(tiny_run, tiny_model):
+    card, config = read_card(tiny_model), load_config(tiny_run)
+    assert card.sampler.steps == config.flow_steps and card.sampler.tail == config.tail_steps
+    assert card.training.env_steps == 400 and card.training.seed == 0 and card.training.finished
+    assert card.eval["standard"].steps == 4 and card.eval["one_step"].steps == 1
+    assert card.action.low == [-1.0, -1.0] and card.action.high == [1.0, 1.0]
+
+
+def test_default_size_model_is_well_under_two_megabytes(tmp_path):
+    run = tmp_path / "run"
+    args = ["--env", "Walker2d-v5", "--steps", "40", "--learning-starts", "30", "--eval-every", "40"]
+    run_module("training.train", *args, "--eval-episodes", "1", "--out", str(run), check=True)
+    card = export_run(run, tmp_path / "Walker2d-v5")
+    sizes = {name: (tmp_path / "Walker2d-v5" / name).stat().st_size for name in card.files}
+    assert max(sizes.values()) < 2_000_000, sizes
+    assert card.obs_dim == 17 and card.act_dim == 6
+
+
+def test_unfinished_checkpoint_is_refused_unless_asked(tiny_run, tmp_path):
+    state = load_checkpoint(tiny_run)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
+    save_checkpoint(run, state | {"finished": False, "step": 200})
+    out = tmp_path / "models" / "m"
+    proc = run_module("training.export", str(run), "--out", str(out))
+    assert proc.returncode == 2 and "checkpoint is unfinished (step 200 of 400)" in proc.stderr
+    assert not out.exists() and not out.parent.exists()
+    ok = run_module("training.export", str(run), "--out", str(out), "--allow-unfinished")
+    assert ok.returncode == 0 and not read_card(out).training.finished
+
+
+def test_mismatched_config_is_refused(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint(run, load_checkpoint(tiny_run))
+    config = (tiny_run / "config.json").read_text().replace('"gamma": 0.99', '"gamma": 0.9')
+    (run / "config.json").write_text(config)
+    proc = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
+    assert proc.returncode == 2 and "another config" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("content", [None, b"not a checkpoint"])
+def test_missing_or_corrupt_checkpoint_is_refused(tiny_run, tmp_path, content):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
+    if content is not None:
+        (run / "checkpoint.pt").write_bytes(content)
+    proc = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert not (tmp_path / "m").exists()
+
+
+def test_failed_export_keeps_the_existing_model(tiny_run, tiny_model, tmp_path):
+    import shutil
+
+    out = tmp_path / "m"
+    shutil.copytree(tiny_model, out)
+    before = (out / "model.json").read_text()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
+    proc = run_module("training.export", str(run), "--out", str(out))
+    assert proc.returncode == 2 and (out / "model.json").read_text() == before

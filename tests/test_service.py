@@ -1,0 +1,225 @@
+"""The policy service through TestClient (lifespan on) and as a real uvicorn process."""
+
+from __future__ import annotations
+
+import json
+import logging
+import random
+import subprocess
+import sys
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from tests.conftest import REPO, serve
+
+MODEL = "MultiGoal-v0"
+
+
+@pytest.fixture
+def client(model_dir, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    monkeypatch.setenv("TRFP_MAX_BATCH", "64")
+    from service.app import app
+
+    with TestClient(app) as c:
+        yield c
+
+
+def post(client, **body):
+    return client.post("/act", json=body)
+
+
+def test_single_observation(client):
+    r = post(client, observation=[0.1, -0.2])
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["model"] == MODEL and body["steps"] == 4 and body["candidates"] == 4 and body["deterministic"]
+    assert len(body["action"]) == 2 and isinstance(body["q_value"], float)
+    assert "actions" not in body
+
+
+@pytest.mark.parametrize(
+    "steps, candidates, deterministic, nfe",
+    [
+        (4, 4, True, (3 * 2 + 1) * 4),
+        (1, 4, True, 4),
+        (2, 1, True, 2 + 1),
+        (4, 2, False, (3 * 2 + 1) * 2),
+        (8, 1, True, 6 * 2 + 2),
+    ],
+)
+def test_nfe_counts_every_actor_evaluation(client, steps, candidates, deterministic, nfe):
+    r = post(client, observation=[0.0, 0.0], steps=steps, candidates=candidates, deterministic=deterministic)
+    assert r.status_code == 200 and r.json()["nfe"] == nfe
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_same_seed_same_actions(client, deterministic):
+    body = {"observations": [[0.5, 0.5], [-1.0, 2.0]], "seed": 11, "deterministic": deterministic}
+    a, b = post(client, **body).json(), post(client, **body).json()
+    assert a["actions"] == b["actions"]
+    c = post(client, **(body | {"seed": 12})).json()
+    assert c["actions"] != a["actions"]
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_batch_equals_one_by_one(client, deterministic):
+    rows = [[0.1 * i, -0.3 * i] for i in range(6)]
+    batch = post(client, observations=rows, seed=5, steps=2, deterministic=deterministic).json()
+    for i, row in enumerate(rows):
+        single = post(client, observation=row, seed=5 + i, steps=2, deterministic=deterministic).json()
+        np.testing.assert_allclose(single["action"], batch["actions"][i], atol=1e-6)
+        assert single["q_value"] == pytest.approx(batch["q_values"][i], abs=1e-5)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_actions_stay_inside_the_bounds(client, deterministic):
+    rows = (np.random.default_rng(0).standard_normal((64, 2)) * 100).tolist()
+    body = post(client, observations=rows, deterministic=deterministic, candidates=8).json()
+    actions = np.array(body["actions"])
+    assert actions.shape == (64, 2) and (np.abs(actions) <= 1.0).all()
+
+
+@pytest.mark.parametrize(
+    "body, status, field, words",
+    [
+        ({"observation": [0.1]}, 422, "observation", "expects 2 numbers per observation, got 1"),
+        ({"observations": [[0.1, 0.2], [0.3]]}, 422, "observations.1", "expects 2 numbers per observation, got 1"),
+        ({"observation": ["a", 1]}, 422, "observation.0", "valid number"),
+        ({"observation": [[1, 2], 3]}, 422, "observation.0", "valid number"),
+        ({"observation": [True, 1]}, 422, "observation.0", "valid number"),
+        ({"observation": {"x": 1}}, 422, "observation", "valid list"),
+        ({"observation": [1e300, 1]}, 422, "observation", "finite float32"),
+        ({"observations": []}, 422, "body", "at least one observation"),
+        ({}, 422, "body", "exactly one of 'observation'"),
+        ({"observation": [1, 2], "observations": [[1, 2]]}, 422, "body", "exactly one of 'observation'"),
+        ({"observations": [[0.0, 0.0]] * 65}, 422, "observations", "at most 64 observations"),
+        ({"observation": [1, 2], "steps": 0}, 422, "steps", "greater than or equal to 1"),
+        ({"observation": [1, 2], "steps": 33}, 422, "steps", "at most 32"),
+        ({"observation": [1, 2], "steps": "4"}, 422, "steps", "valid integer"),
+        ({"observation": [1, 2], "steps": 10**30}, 422, "steps", "at most 32"),
+        ({"observation": [1, 2], "candidates": 0}, 422, "candidates", "greater than or equal to 1"),
+        ({"observation": [1, 2], "candidates": 65}, 422, "candidates", "at most 64"),
+        ({"observation": [1, 2], "deterministic": "yes"}, 422, "deterministic", "valid boolean"),
+        ({"observation": [1, 2], "seed": -1}, 422, "seed", "greater than or equal to 0"),
+        ({"observation": [1, 2], "temperature": 1}, 422, "temperature", "Extra inputs"),
+        ({"observation": [1, 2], "model": "nope"}, 404, None, "unknown model 'nope'"),
+    ],
+)
+def test_bad_input_gets_a_clear_4xx(client, body, status, field, words):
+    r = post(client, **body)
+    assert r.status_code == status, r.text
+    payload = r.json()
+    assert words in payload["error"]
+    if field is not None:
+        assert field in [d["field"] for d in payload["detail"]]
+
+
+@pytest.mark.parametrize(
+    "raw", [b"not json", b'{"observation": [NaN, 1]}', b'{"observation": [Infinity, 1]}', b"[1, 2]", b""]
+)
+def test_bodies_that_are_not_a_request_get_422(client, raw):
+    r = client.post("/act", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["error"]
+
+
+def test_random_junk_never_gets_a_5xx(client):
+    rng = random.Random(0)
+    atoms = [None, True, "x", 1, -1, 0.5, 1e308, [], {}, [1.0, 2.0], [[1.0, 2.0]], 10**20, "MultiGoal-v0"]
+    keys = ["observation", "observations", "model", "steps", "candidates", "deterministic", "seed", "other"]
+    for _ in range(300):
+        body = {rng.choice(keys): rng.choice(atoms) for _ in range(rng.randint(0, 5))}
+        r = client.post("/act", content=json.dumps(body), headers={"content-type": "application/json"})
+        assert r.status_code < 500, (body, r.text)
+
+
+def test_model_routes_health_and_docs(client):
+    models = client.get("/models").json()
+    assert models["default"] == MODEL and [m["name"] for m in models["models"]] == [MODEL]
+    card = client.get(f"/models/{MODEL}").json()
+    assert card["obs_dim"] == 2 and card["sampler"]["steps"] == 4
+    assert client.get("/models/nope").status_code == 404
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").json()["models"] == [MODEL]
+    assert "/act" in client.get("/openapi.json").json()["paths"]
+    assert client.get("/docs").status_code == 200
+
+
+def test_corrupt_and_tampered_folders_are_refused_and_others_load(model_dir, monkeypatch, caplog):
+    import shutil
+
+    shutil.copytree(model_dir / MODEL, model_dir / "tampered")
+    (model_dir / "tampered" / "critic.onnx").write_bytes(b"\x00" * 100)
+    (model_dir / "broken").mkdir()
+    (model_dir / "broken" / "model.json").write_text("{")
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    from service.app import app
+
+    with caplog.at_level(logging.ERROR, logger="trfp.service"), TestClient(app) as c:
+        listing = c.get("/models").json()
+        assert [m["name"] for m in listing["models"]] == [MODEL]
+        assert "sha256" in listing["refused"]["tampered"] and "JSON" in listing["refused"]["broken"]
+        assert post(c, observation=[0.0, 0.0]).status_code == 200
+        assert post(c, observation=[0.0, 0.0], model="tampered").status_code == 404
+    logged = caplog.text
+    assert "refused model folder tampered" in logged and "refused model folder broken" in logged
+
+
+def test_not_ready_without_models(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(tmp_path))
+    from service.app import app
+
+    with TestClient(app) as c:
+        assert c.get("/healthz").status_code == 200
+        assert c.get("/readyz").status_code == 503
+        r = post(c, observation=[0.0, 0.0])
+        assert r.status_code == 404 and "loaded: none" in r.json()["error"]
+
+
+def test_api_key(model_dir, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    monkeypatch.setenv("TRFP_API_KEY", "s3cret")
+    from service.app import app
+
+    with TestClient(app) as c:
+        assert post(c, observation=[0.0, 0.0]).status_code == 401
+        wrong = c.post("/act", json={"observation": [0.0, 0.0]}, headers={"x-api-key": "nope"})
+        assert wrong.status_code == 401 and "API key" in wrong.json()["error"]
+        assert c.post("/act", json={"observation": [0, 0]}, headers={"x-api-key": "s3cret"}).status_code == 200
+        bearer = {"authorization": "Bearer s3cret"}
+        assert c.post("/act", json={"observation": [0, 0]}, headers=bearer).status_code == 200
+        assert c.get("/healthz").status_code == 200
+
+
+def test_service_imports_and_serves_without_torch(model_dir):
+    script = f"""
+import sys
+sys.modules["torch"] = None  # any import of torch now fails
+os.environ["TRFP_MODEL_DIR"] = {str(model_dir)!r}
+from fastapi.testclient import TestClient
+from service.app import app
+with TestClient(app) as c:
+    r = c.post("/act", json={{"observation": [0.0, 0.0], "deterministic": False}})
+    assert r.status_code == 200, r.text
+assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules if sys.modules[m] is not None)
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
+
+
+@pytest.fixture
+def live_server(model_dir):
+    with serve(model_dir) as url:
+        yield url
+
+
+def test_real_uvicorn_server(live_server):
+    with httpx.Client(base_url=live_server, timeout=10) as http:
+        r = http.post("/act", json={"observation": [1.0, -1.0], "steps": 1, "candidates": 4, "seed": 0})
+        assert r.status_code == 200 and len(r.json()["action"]) == 2
+        assert http.post("/act", content=b"{", headers={"content-type": "application/json"}).status_code == 422
+        assert http.get("/models").json()["default"] == MODEL

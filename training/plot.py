@@ -1,0 +1,100 @@
+"""Learning curves of one or more runs, standard and one-step, mean and std over seeds.
+
+    python -m training.plot RUN [RUN ...] --out FIG.png
+
+A RUN is a run folder or a ``metrics.csv``. Runs that differ only in their seed are
+grouped into one curve (mean, shaded one std).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from training.checkpoint import CONFIG_FILE, METRICS_FILE, read_metrics
+from training.train import PROTOCOLS
+
+
+
+def _label(run: Path) -> str:
+    config_path = run / CONFIG_FILE
+    if not config_path.exists():
+        return run.name
+    config = json.loads(config_path.read_text())
+    extras = []
+    if not config.get("straightening", True):
+        extras.append("no straightening")
+    if config.get("tail_steps", 1) == 0:
+        extras.append("no tail")
+    if config.get("eval_candidates", 4) == 1:
+        extras.append("N=1")
+    return config["env"] + (f" ({', '.join(extras)})" if extras else "")
+
+
+def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Curves grouped by label: each run gives step and per-protocol mean returns."""
+    groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
+    for run in runs:
+        folder = run.parent if run.name == METRICS_FILE else run
+        rows = read_metrics(folder)
+        if not rows:
+            raise ValueError(f"{folder} has no {METRICS_FILE}")
+        curve = {"step": np.array([int(r["step"]) for r in rows])}
+        for protocol in PROTOCOLS:
+            curve[protocol] = np.array([float(r[f"{protocol}_return_mean"]) for r in rows])
+        groups[_label(folder)].append(curve)
+    return groups
+
+
+def plot(runs: list[Path], out: Path, title: str | None = None) -> None:
+    """Draw one panel per protocol and save to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = load_curves(runs)
+    fig, axes = plt.subplots(1, len(PROTOCOLS), figsize=(6 * len(PROTOCOLS), 4), sharey=True)
+    for ax, protocol in zip(axes, PROTOCOLS):
+        for label, curves in groups.items():
+            n = min(len(c["step"]) for c in curves)  # align seeds on their common evaluations
+            steps = curves[0]["step"][:n]
+            values = np.stack([c[protocol][:n] for c in curves])
+            mean, std = values.mean(0), values.std(0)
+            ax.plot(steps, mean, label=f"{label} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+        name = "standard (K=4)" if protocol == "standard" else "one-step (K=1)"
+        ax.set_title(f"{title + ': ' if title else ''}{name}")
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("evaluation return")
+    axes[-1].legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    parser = argparse.ArgumentParser(prog="python -m training.plot", description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders or metrics.csv files")
+    parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    parser.add_argument("--title", default=None, help="title prefix")
+    args = parser.parse_args(argv)
+    try:
+        plot(args.runs, args.out, args.title)
+    except (ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
