@@ -119,7 +119,9 @@ def print_summary(s: dict) -> None:
     print(f"  sampler   K={s['steps']} N={s['candidates']} {mode}, NFE {s['nfe']} per action")
     print(f"  return    {s['return_mean']:.1f} +- {s['return_std']:.1f}")
     print(f"  length    {s['length_mean']:.1f} (min {min(s['lengths'])}, max {max(s['lengths'])})")
-    print(f"  /act      p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms over {s['act_requests']} calls")
+    print(
+        f"  /act      p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms over {s['act_requests']} calls"
+    )
     if "goals_reached" in s:
         print("  goals     " + ", ".join(f"{g}: {n}" for g, n in s["goals_reached"].items()))
     if s.get("videos"):

@@ -20,7 +20,6 @@ from training.checkpoint import CONFIG_FILE, METRICS_FILE, read_metrics
 from training.train import PROTOCOLS
 
 
-
 def _label(run: Path) -> str:
     config_path = run / CONFIG_FILE
     if not config_path.exists():
