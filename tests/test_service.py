@@ -198,6 +198,7 @@ def test_service_imports_and_serves_without_torch(model_dir):
     script = f"""
 import sys
 sys.modules["torch"] = None  # any import of torch now fails
+import os
 os.environ["TRFP_MODEL_DIR"] = {str(model_dir)!r}
 from fastapi.testclient import TestClient
 from service.app import app
