@@ -151,3 +151,29 @@ def test_plot_draws_learning_curves(tiny_run, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = run_module("training.plot", str(tmp_path), "--out", str(tmp_path / "x.png"))
     assert bad.returncode == 2 and "has no metrics.csv" in bad.stderr
+
+
+MUJOCO_TASKS = [
+    "Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "InvertedDoublePendulum-v5",
+    "InvertedPendulum-v5", "Pusher-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("env_id", MUJOCO_TASKS)
+def test_agent_drives_every_mujoco_task_of_the_paper(env_id):
+    from training.agent import TRFPAgent
+    from training.buffer import ReplayBuffer
+
+    env = make_env(env_id, seed=0)
+    obs, _ = env.reset(seed=0)
+    low, high = env.action_space.low, env.action_space.high
+    agent = TRFPAgent(TrainConfig(env=env_id, hidden_sizes=(32, 32)), obs.shape[0], low, high, torch.device("cpu"))
+    buffer = ReplayBuffer(8, obs.shape[0], len(low), torch.device("cpu"))
+    for act in (agent.explore(obs), agent.act(obs, 1, 4), agent.act(obs, 4, 4)):
+        assert act.shape == low.shape and np.all(act >= low) and np.all(act <= high)
+        next_obs, reward, terminated, _, _ = env.step(act)
+        buffer.add(obs, act, reward, next_obs, terminated)
+        obs = next_obs
+    metrics = agent.update(buffer.sample(4))
+    assert all(torch.isfinite(v) for v in metrics.values())
+    env.close()
