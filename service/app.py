@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import hmac
 import logging
+import os
+import socket
 from contextlib import asynccontextmanager
 
 import numpy as np
@@ -22,6 +24,26 @@ from service.settings import Settings
 
 log = logging.getLogger("trfp.service")
 DEFAULT_CANDIDATES = 4
+# Named in every response's X-Trfp-Instance header, so replicas behind a balancer are told apart.
+INSTANCE = os.environ.get("TRFP_INSTANCE") or socket.gethostname()
+
+
+class InstanceHeader:
+    """Pure ASGI middleware adding ``X-Trfp-Instance`` (cheaper than BaseHTTPMiddleware)."""
+
+    def __init__(self, app, instance: str):
+        self.app, self.header = app, (b"x-trfp-instance", instance.encode())
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def send_with_header(message):
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", []), self.header]
+            await send(message)
+
+        await self.app(scope, receive, send_with_header)
 
 
 @asynccontextmanager
@@ -41,6 +63,7 @@ app = FastAPI(
     lifespan=lifespan,
     responses={422: {"model": ErrorBody}},
 )
+app.add_middleware(InstanceHeader, instance=INSTANCE)
 
 
 def _field(error: dict) -> str:
