@@ -1,0 +1,162 @@
+"""Training throughput: TRFP against Stable-Baselines3 SAC, side by side in one run.
+
+    python -m training.bench [--env Hopper-v5] [--json]
+
+Times, at the paper's sizes (3x256 Mish, batch 256, one update per env step), the TRFP
+update alone and whole training steps (env step + acting + update), then the same for
+Stable-Baselines3 SAC with the same network sizes, batch and update ratio. Prints
+updates/s, env steps/s, the ratio, the FLOP count of one TRFP update and the achieved
+GFLOP/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from training.agent import TRFPAgent
+from training.buffer import ReplayBuffer
+from training.config import TrainConfig
+from training.envs import make_env
+from training.flow import gradient_cut
+
+
+def mlp_macs(sizes: list[int]) -> int:
+    """Multiply-accumulates of one row through an MLP with these layer sizes."""
+    return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def trfp_update_flops(config: TrainConfig, obs_dim: int, act_dim: int) -> float:
+    """Matmul FLOPs of one TRFP update (a backward pass counted as twice the forward).
+
+    Prefix (no graph) on s and s' together, the target tail and target critics on s',
+    critic forward + backward, actor tail forward + backward through critics used as
+    constants (input gradient only), and the straightening forward + backward.
+    """
+    b, hidden = config.batch_size, list(config.hidden_sizes)
+    actor = 2 * mlp_macs([obs_dim + act_dim + 17, *hidden, 2 * act_dim])  # FLOPs per row
+    critic = 2 * 2 * mlp_macs([obs_dim + act_dim, *hidden, 1])  # twin
+    cut = gradient_cut(config.flow_steps, config.tail_steps)
+    prefix_evals = sum(2 if config.solver == "heun" else 1 for _ in range(cut))
+    tail_evals = config.flow_steps - cut
+    flops = prefix_evals * 2 * b * actor  # prefix of s and s'
+    flops += tail_evals * b * actor + b * critic  # critic target
+    flops += 3 * b * critic  # critic loss, forward + backward
+    flops += 3 * tail_evals * b * actor + 2 * b * critic  # truncated actor loss
+    if config.straightening and config.fm_weight > 0:
+        flops += 3 * b * actor
+    return float(flops)
+
+
+def fill(buffer: ReplayBuffer, env, n: int, seed: int) -> np.ndarray:
+    """``n`` random transitions into ``buffer``; returns the last observation."""
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, terminated)
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+    return obs
+
+
+def bench_trfp(env_id: str, updates: int, steps: int, warmup: int) -> dict:
+    """TRFP updates/s on a filled buffer, then env steps/s of the full training step."""
+    config = TrainConfig(env=env_id)
+    env = make_env(env_id, seed=0)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    torch.manual_seed(0)
+    agent = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
+    buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
+    obs = fill(buffer, env, 2_000, seed=0)
+    for _ in range(warmup):
+        agent.update(buffer.sample(config.batch_size))
+    started = time.perf_counter()
+    for _ in range(updates):
+        agent.update(buffer.sample(config.batch_size))
+    update_s = (time.perf_counter() - started) / updates
+
+    started = time.perf_counter()
+    for _ in range(steps):
+        action = agent.explore(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, terminated)
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+        agent.update(buffer.sample(config.batch_size))
+    step_s = (time.perf_counter() - started) / steps
+    flops = trfp_update_flops(config, obs_dim, act_dim)
+    return {
+        "updates_per_s": 1.0 / update_s,
+        "env_steps_per_s": 1.0 / step_s,
+        "update_flops": flops,
+        "achieved_gflops": flops / update_s / 1e9,
+    }
+
+
+def bench_sac(env_id: str, updates: int, steps: int, warmup: int) -> dict:
+    """The same measurements for Stable-Baselines3 SAC with TRFP's sizes."""
+    from stable_baselines3 import SAC
+
+    env = make_env(env_id, seed=0)
+    hidden = [256, 256, 256]
+    model = SAC(
+        "MlpPolicy",
+        env,
+        batch_size=256,
+        learning_starts=2_000,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs={"net_arch": {"pi": hidden, "qf": hidden}, "activation_fn": torch.nn.Mish},
+        seed=0,
+        device="cpu",
+        verbose=0,
+    )
+    model.learn(total_timesteps=2_000 + warmup)  # fill the buffer, then warm up
+    started = time.perf_counter()
+    model.train(gradient_steps=updates, batch_size=256)
+    update_s = (time.perf_counter() - started) / updates
+    started = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    step_s = (time.perf_counter() - started) / steps
+    return {"updates_per_s": 1.0 / update_s, "env_steps_per_s": 1.0 / step_s}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run both benchmarks and print the comparison."""
+    p = argparse.ArgumentParser(prog="python -m training.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--updates", type=int, default=200, help="timed updates of each algorithm")
+    p.add_argument("--steps", type=int, default=200, help="timed whole training steps of each algorithm")
+    p.add_argument("--warmup", type=int, default=30)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    trfp = bench_trfp(args.env, args.updates, args.steps, args.warmup)
+    sac = bench_sac(args.env, args.updates, args.steps, args.warmup)
+    result = {
+        "env": args.env,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "trfp": trfp,
+        "sac": sac,
+        "update_ratio": trfp["updates_per_s"] / sac["updates_per_s"],
+        "env_step_ratio": trfp["env_steps_per_s"] / sac["env_steps_per_s"],
+    }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{args.env}, 3x256 Mish, batch 256, one update per env step, {result['threads']} torch threads")
+    print(f"{'':24}{'TRFP':>12}{'SB3 SAC':>12}{'ratio':>8}")
+    for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
+        print(f"{name:24}{trfp[key]:12.1f}{sac[key]:12.1f}{trfp[key] / sac[key]:8.2f}")
+    print(f"TRFP update: {trfp['update_flops'] / 1e9:.2f} GFLOP, {trfp['achieved_gflops']:.1f} GFLOP/s achieved")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
