@@ -35,6 +35,7 @@ class InstanceHeader:
         self.app, self.header = app, (b"x-trfp-instance", instance.encode())
 
     async def __call__(self, scope, receive, send):
+        """Pass the request on; add the header to the response start."""
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
 

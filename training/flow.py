@@ -47,15 +47,15 @@ def step_velocity(
     v0, log_sigma = actor(obs, u, torch.full_like(u[:, :1], step.t0))
     if not step.second_order:
         return v0, log_sigma
-    v1, _ = actor(obs, u + dt * v0, torch.full_like(u[:, :1], step.t1))
-    return 0.5 * (v0 + v1), log_sigma
+    v1, _ = actor(obs, torch.add(u, v0, alpha=dt), torch.full_like(u[:, :1], step.t1))
+    return torch.add(v0, v1).mul_(0.5), log_sigma
 
 
 def integrate(actor: FlowActor, obs: torch.Tensor, u: torch.Tensor, steps: list[Step]) -> torch.Tensor:
     """Noise-free integration of ``u`` over ``steps`` (noisy steps run with eps = 0)."""
     for step in steps:
         velocity, _ = step_velocity(actor, obs, u, step)
-        u = u + (step.t1 - step.t0) * velocity
+        u = torch.add(u, velocity, alpha=step.t1 - step.t0)
     return u
 
 
