@@ -137,6 +137,14 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def card_fingerprint(folder: Path | str) -> str:
+    """sha256 of a folder's ``model.json``, which itself holds the sha256 of each ONNX file."""
+    try:
+        return hashlib.sha256((Path(folder) / CARD_FILE).read_bytes()).hexdigest()
+    except OSError as exc:
+        raise ModelFolderError(f"{folder}: cannot read {CARD_FILE} ({exc})") from None
+
+
 def read_card(folder: Path | str) -> ModelCard:
     """Read and validate ``model.json`` of a model folder (files are not checked)."""
     folder = Path(folder)

@@ -15,9 +15,11 @@ from contextlib import asynccontextmanager
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.middleware import BATCH, NFE, REGISTRY, BodyLimit, InstanceHeader, Metrics
 from service.registry import ModelRegistry
 from service.schemas import ActRequest, ActResponse, ErrorBody, ModelList
 from service.settings import Settings
@@ -26,25 +28,6 @@ log = logging.getLogger("trfp.service")
 DEFAULT_CANDIDATES = 4
 # Named in every response's X-Trfp-Instance header, so replicas behind a balancer are told apart.
 INSTANCE = os.environ.get("TRFP_INSTANCE") or socket.gethostname()
-
-
-class InstanceHeader:
-    """Pure ASGI middleware adding ``X-Trfp-Instance`` (cheaper than BaseHTTPMiddleware)."""
-
-    def __init__(self, app, instance: str):
-        self.app, self.header = app, (b"x-trfp-instance", instance.encode())
-
-    async def __call__(self, scope, receive, send):
-        """Pass the request on; add the header to the response start."""
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-
-        async def send_with_header(message):
-            if message["type"] == "http.response.start":
-                message["headers"] = [*message.get("headers", []), self.header]
-            await send(message)
-
-        await self.app(scope, receive, send_with_header)
 
 
 @asynccontextmanager
@@ -65,6 +48,8 @@ app = FastAPI(
     responses={422: {"model": ErrorBody}},
 )
 app.add_middleware(InstanceHeader, instance=INSTANCE)
+app.add_middleware(BodyLimit, default=Settings.model_fields["max_body_bytes"].default)
+app.add_middleware(Metrics)  # outermost: counts every answer, 413s included
 
 
 def _field(error: dict) -> str:
@@ -143,6 +128,26 @@ def list_models(registry: ModelRegistry = Depends(registry_of)) -> ModelList:
     return ModelList(default=registry.default, models=cards, refused=registry.refused)
 
 
+@app.post(
+    "/models/reload",
+    tags=["models"],
+    response_model=ModelList,
+    responses={401: {"model": ErrorBody}},
+    dependencies=[Depends(require_api_key)],
+)
+def reload_models(registry: ModelRegistry = Depends(registry_of)) -> ModelList:
+    """Rescan the model dir without a restart: new and replaced folders are loaded; a
+    folder that fails to load is refused and its previous version, if any, keeps serving."""
+    registry.load_all()
+    return list_models(registry)
+
+
+@app.get("/metrics", tags=["health"], response_class=Response)
+def metrics() -> Response:
+    """Prometheus text format: requests by route and status, latencies, batch sizes, NFE."""
+    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
+
+
 @app.get("/models/{name}", tags=["models"], responses={404: {"model": ErrorBody}})
 def model_card(name: str, registry: ModelRegistry = Depends(registry_of)) -> dict:
     """One model card (``model.json``)."""
@@ -192,6 +197,8 @@ def act(
         raise _invalid(field, "observation values must be finite float32 numbers (|x| < 3.4e38)")
 
     result = policy.act(obs, steps, candidates, body.deterministic, body.seed)
+    BATCH.observe(len(rows))
+    NFE.observe(result.nfe)
     common = dict(model=name, steps=steps, candidates=candidates, deterministic=body.deterministic, nfe=result.nfe)
     if single:
         return ActResponse(**common, action=result.actions[0].tolist(), q_value=float(result.q_values[0]))

@@ -21,6 +21,7 @@ from model_format import (
     ModelCard,
     Step,
     actor_evaluations,
+    card_fingerprint,
     load_card,
     transport_plan,
 )
@@ -73,6 +74,7 @@ class OnnxPolicy:
 
     def __init__(self, folder: Path | str, threads: int = 1):
         self.folder = Path(folder)
+        self.fingerprint = card_fingerprint(self.folder)
         self.card: ModelCard = load_card(self.folder)  # checks every file's sha256
         options = session_options(threads)
         providers = ["CPUExecutionProvider"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from model_format import CARD_FILE, ModelFolderError
+from model_format import CARD_FILE, ModelFolderError, card_fingerprint
 from service.policy import OnnxPolicy
 
 log = logging.getLogger("trfp.service")
@@ -28,28 +28,38 @@ class ModelRegistry:
         return min(self.models) if self.models else None
 
     def load_all(self) -> None:
-        """Load every folder holding a model card; a bad folder is logged and skipped."""
-        models, refused = {}, {}
-        folders = (
-            sorted(p for p in self.model_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
-            if self.model_dir.is_dir()
-            else []
-        )
+        """(Re)load every folder holding a model card, keeping what has not changed.
+
+        A folder that fails to load is recorded in ``refused`` with the reason; if an
+        earlier version of it was loaded, that version keeps serving. Folders that are
+        gone are dropped. The new state replaces the old in one assignment.
+        """
+        models: dict[str, OnnxPolicy] = {}
+        refused: dict[str, str] = {}
         if not self.model_dir.is_dir():
             log.error("model dir %s does not exist; serving no models", self.model_dir)
+            folders = []
+        else:
+            folders = sorted(p for p in self.model_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
         for folder in folders:
             if not (folder / CARD_FILE).exists():
                 continue
+            old = self.models.get(folder.name)
             try:
-                policy = OnnxPolicy(folder, self.threads)
+                fingerprint = card_fingerprint(folder)
+                if old is not None and old.fingerprint == fingerprint:
+                    models[folder.name] = old  # unchanged: no reload
+                    continue
+                models[folder.name] = OnnxPolicy(folder, self.threads)
             except ModelFolderError as exc:
                 refused[folder.name] = str(exc)
             except Exception as exc:  # ONNX Runtime refusing a corrupt graph, say
                 refused[folder.name] = f"{folder}: cannot load ({type(exc).__name__}: {exc})"
-            else:
-                models[folder.name] = policy
-        for name, reason in refused.items():
-            log.error("refused model folder %s: %s", name, reason)
+            if folder.name in refused:
+                log.error("refused model folder %s: %s", folder.name, refused[folder.name])
+                if old is not None:
+                    models[folder.name] = old
+                    log.warning("model %s keeps serving its previous version", folder.name)
         self.models, self.refused = models, refused
         if self.models and self.preferred_default not in self.models:
             log.warning("default model %r is not loaded; using %r", self.preferred_default, self.default)

@@ -24,4 +24,5 @@ class Settings(BaseSettings):
     max_batch: int = Field(1024, ge=1, description="most observations in one /act request")
     max_steps: int = Field(32, ge=1, description="largest 'steps' a request may ask for")
     max_candidates: int = Field(64, ge=1, description="largest 'candidates' a request may ask for")
+    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="largest request body in bytes (413 past it)")
     api_key: SecretStr | None = Field(None, description="if set, /act needs this key (X-API-Key or Bearer)")

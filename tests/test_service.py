@@ -11,7 +11,9 @@ import sys
 import httpx
 import numpy as np
 import pytest
+import schemathesis
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
 
 from tests.conftest import REPO, serve
 
@@ -201,6 +203,7 @@ sys.modules["torch"] = None  # any import of torch now fails
 import os
 os.environ["TRFP_MODEL_DIR"] = {str(model_dir)!r}
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
 from service.app import app
 with TestClient(app) as c:
     r = c.post("/act", json={{"observation": [0.0, 0.0], "deterministic": False}})
@@ -224,3 +227,94 @@ def test_real_uvicorn_server(live_server):
         assert r.status_code == 200 and len(r.json()["action"]) == 2
         assert http.post("/act", content=b"{", headers={"content-type": "application/json"}).status_code == 422
         assert http.get("/models").json()["default"] == MODEL
+
+
+def test_reload_picks_up_new_and_replaced_models_and_keeps_the_old_when_refused(model_dir, monkeypatch):
+    from model_format import ONNX_FILES, read_card, write_model_folder
+
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    from service.app import app
+
+    source = model_dir / MODEL
+    card = read_card(source)
+    blobs = {n: (source / n).read_bytes() for n in ONNX_FILES}
+    with TestClient(app) as c:
+        before = post(c, observation=[0.3, 0.3], seed=1).json()
+        write_model_folder(model_dir / "second", card.model_copy(update={"name": "second"}), blobs)
+        listing = c.post("/models/reload").json()
+        assert [m["name"] for m in listing["models"]] == [MODEL, "second"]
+        assert post(c, observation=[0.3, 0.3], seed=1, model="second").json()["action"] == before["action"]
+        # A replaced folder that is corrupt is refused; the old version keeps serving.
+        (source / "policy.onnx").write_bytes(b"garbage")
+        (source / "model.json").write_text((source / "model.json").read_text().replace('"seed": 0', '"seed": 9'))
+        listing = c.post("/models/reload").json()
+        assert MODEL in listing["refused"] and MODEL in [m["name"] for m in listing["models"]]
+        assert post(c, observation=[0.3, 0.3], seed=1).json()["action"] == before["action"]
+        # A removed folder is dropped.
+        import shutil
+
+        shutil.rmtree(model_dir / "second")
+        assert "second" not in [m["name"] for m in c.post("/models/reload").json()["models"]]
+
+
+def test_reload_needs_the_api_key(model_dir, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    monkeypatch.setenv("TRFP_API_KEY", "k")
+    from service.app import app
+
+    with TestClient(app) as c:
+        assert c.post("/models/reload").status_code == 401
+        assert c.post("/models/reload", headers={"x-api-key": "k"}).status_code == 200
+        assert c.get("/metrics").status_code == 200  # metrics stay open
+
+
+def test_body_over_the_limit_gets_413_naming_it(model_dir, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    monkeypatch.setenv("TRFP_MAX_BODY_BYTES", "2048")
+    from service.app import app
+
+    with TestClient(app) as c:
+        r = post(c, observations=[[0.0, 0.0]] * 400)
+        assert r.status_code == 413 and "limit of 2048 bytes" in r.json()["error"]
+
+        def chunks():  # no Content-Length: counted as it streams
+            yield b'{"observations": ['
+            for _ in range(400):
+                yield b"[0.0, 0.0],"
+            yield b"[0.0, 0.0]]}"
+
+        r = c.post("/act", content=chunks(), headers={"content-type": "application/json"})
+        assert r.status_code == 413
+        assert post(c, observation=[0.0, 0.0]).status_code == 200
+
+
+def test_metrics_in_prometheus_format(client):
+    post(client, observations=[[0.0, 0.0]] * 3, steps=1, candidates=2)
+    post(client, observation=[0.0])
+    text = client.get("/metrics").text
+    assert 'trfp_requests_total{route="/act",status="200"}' in text
+    assert 'trfp_requests_total{route="/act",status="422"}' in text
+    assert "trfp_request_seconds_bucket" in text
+    assert "trfp_act_batch_size_count" in text and "trfp_act_nfe_sum" in text
+
+
+def test_schemathesis_finds_no_server_error(model_dir, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    from service.app import app
+
+    with TestClient(app):  # the lifespan loads the models
+        schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+        operations = [result.ok() for result in schema.get_all_operations()]
+        assert any(op.path == "/act" for op in operations)
+        statuses = []
+        for operation in operations:
+
+            @given(case=operation.as_strategy())
+            @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+            def check(case):
+                response = case.call()
+                statuses.append(response.status_code)
+                assert response.status_code < 500, (case.method, case.path, case.body, response.text)
+
+            check()
+    assert len(statuses) > 50 and 422 in statuses and 200 in statuses

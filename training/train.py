@@ -123,7 +123,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, command: str = "
         state = load_checkpoint(out, map_location=device)
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())  # map_location may have moved it
         start_step, wall_offset = state["step"], state["wall_time_s"]
         episodes, last_eval = state["episodes"], state["last_eval"]
         command = state.get("command", command)
