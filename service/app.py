@@ -12,20 +12,20 @@ import os
 import socket
 from contextlib import asynccontextmanager
 
-import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.middleware import BATCH, NFE, REGISTRY, BodyLimit, InstanceHeader, Metrics
+from service.acting import act_and_record, find_model, observation_batch, sampler_settings
+from service.middleware import REGISTRY, BodyLimit, InstanceHeader, Metrics
+from service.oip import build_router
 from service.registry import ModelRegistry
 from service.schemas import ActRequest, ActResponse, ErrorBody, ModelList
 from service.settings import Settings
 
 log = logging.getLogger("trfp.service")
-DEFAULT_CANDIDATES = 4
 # Named in every response's X-Trfp-Instance header, so replicas behind a balancer are told apart.
 INSTANCE = os.environ.get("TRFP_INSTANCE") or socket.gethostname()
 
@@ -81,10 +81,6 @@ async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONRes
     )
 
 
-def _invalid(field: str, message: str) -> RequestValidationError:
-    return RequestValidationError([{"loc": ("body", field), "msg": message, "type": "value_error"}])
-
-
 def registry_of(request: Request) -> ModelRegistry:
     """The loaded models."""
     return request.app.state.registry
@@ -105,6 +101,9 @@ def require_api_key(request: Request, settings: Settings = Depends(settings_of))
         given = auth[7:].strip()
     if not hmac.compare_digest(given.encode(), settings.api_key.get_secret_value().encode()):
         raise HTTPException(401, "missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+
+
+app.include_router(build_router(require_api_key))
 
 
 @app.get("/healthz", tags=["health"])
@@ -151,9 +150,8 @@ def metrics() -> Response:
 @app.get("/models/{name}", tags=["models"], responses={404: {"model": ErrorBody}})
 def model_card(name: str, registry: ModelRegistry = Depends(registry_of)) -> dict:
     """One model card (``model.json``)."""
-    if name not in registry.models:
-        raise HTTPException(404, f"unknown model {name!r}; loaded: {', '.join(sorted(registry.models)) or 'none'}")
-    return registry.models[name].card.model_dump() | {"name": name}
+    name, policy = find_model(registry, name)
+    return policy.card.model_dump() | {"name": name}
 
 
 @app.post(
@@ -170,35 +168,12 @@ def act(
     settings: Settings = Depends(settings_of),
 ) -> ActResponse:
     """Sample actions for one observation or a batch."""
-    name = body.model or registry.default
-    if name is None or name not in registry.models:
-        raise HTTPException(404, f"unknown model {name!r}; loaded: {', '.join(sorted(registry.models)) or 'none'}")
-    policy = registry.models[name]
-    steps = body.steps if body.steps is not None else policy.card.sampler.steps
-    candidates = body.candidates if body.candidates is not None else DEFAULT_CANDIDATES
-    if steps > settings.max_steps:
-        raise _invalid("steps", f"steps must be at most {settings.max_steps}, got {steps}")
-    if candidates > settings.max_candidates:
-        raise _invalid("candidates", f"candidates must be at most {settings.max_candidates}, got {candidates}")
-
+    name, policy = find_model(registry, body.model)
+    steps, candidates = sampler_settings(policy, settings, body.steps, body.candidates)
     single = body.observation is not None
     field = "observation" if single else "observations"
-    rows = [body.observation] if single else body.observations
-    if len(rows) > settings.max_batch:
-        raise _invalid(field, f"a batch holds at most {settings.max_batch} observations, got {len(rows)}")
-    obs_dim = policy.card.obs_dim
-    for i, row in enumerate(rows):
-        if len(row) != obs_dim:
-            where = field if single else f"{field}.{i}"
-            raise _invalid(where, f"model {name} expects {obs_dim} numbers per observation, got {len(row)}")
-    with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused below
-        obs = np.asarray(rows, dtype=np.float32)
-    if not np.isfinite(obs).all():
-        raise _invalid(field, "observation values must be finite float32 numbers (|x| < 3.4e38)")
-
-    result = policy.act(obs, steps, candidates, body.deterministic, body.seed)
-    BATCH.observe(len(rows))
-    NFE.observe(result.nfe)
+    obs = observation_batch(policy, settings, [body.observation] if single else body.observations, field, single)
+    result = act_and_record(policy, obs, steps, candidates, body.deterministic, body.seed)
     common = dict(model=name, steps=steps, candidates=candidates, deterministic=body.deterministic, nfe=result.nfe)
     if single:
         return ActResponse(**common, action=result.actions[0].tolist(), q_value=float(result.q_values[0]))

@@ -1,0 +1,66 @@
+"""Checks shared by every route that acts (``/act`` and the Open Inference Protocol)."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import HTTPException
+from fastapi.exceptions import RequestValidationError
+
+from service.middleware import BATCH, NFE
+from service.policy import Actions, OnnxPolicy
+from service.registry import ModelRegistry
+from service.settings import Settings
+
+DEFAULT_CANDIDATES = 4
+
+
+def invalid(field: str, message: str) -> RequestValidationError:
+    """A 422 naming ``field``, in the same shape as pydantic's own errors."""
+    return RequestValidationError([{"loc": ("body", field), "msg": message, "type": "value_error"}])
+
+
+def find_model(registry: ModelRegistry, name: str | None) -> tuple[str, OnnxPolicy]:
+    """The named (or default) model; 404 naming the loaded ones otherwise."""
+    name = name or registry.default
+    if name is None or name not in registry.models:
+        raise HTTPException(404, f"unknown model {name!r}; loaded: {', '.join(sorted(registry.models)) or 'none'}")
+    return name, registry.models[name]
+
+
+def sampler_settings(
+    policy: OnnxPolicy, settings: Settings, steps: int | None, candidates: int | None
+) -> tuple[int, int]:
+    """Steps and candidates of a request, defaults filled in and limits checked."""
+    steps = steps if steps is not None else policy.card.sampler.steps
+    candidates = candidates if candidates is not None else DEFAULT_CANDIDATES
+    if steps > settings.max_steps:
+        raise invalid("steps", f"steps must be at most {settings.max_steps}, got {steps}")
+    if candidates > settings.max_candidates:
+        raise invalid("candidates", f"candidates must be at most {settings.max_candidates}, got {candidates}")
+    return steps, candidates
+
+
+def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
+    """Validated float32 observations [B, obs_dim]; 422 naming the offending row."""
+    if len(rows) > settings.max_batch:
+        raise invalid(field, f"a batch holds at most {settings.max_batch} observations, got {len(rows)}")
+    obs_dim = policy.card.obs_dim
+    for i, row in enumerate(rows):
+        if len(row) != obs_dim:
+            where = field if single else f"{field}.{i}"
+            raise invalid(where, f"model {policy.name} expects {obs_dim} numbers per observation, got {len(row)}")
+    with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused below
+        obs = np.asarray(rows, dtype=np.float32)
+    if not np.isfinite(obs).all():
+        raise invalid(field, "observation values must be finite float32 numbers (|x| < 3.4e38)")
+    return obs
+
+
+def act_and_record(
+    policy: OnnxPolicy, obs: np.ndarray, steps: int, candidates: int, deterministic: bool, seed: int | None
+) -> Actions:
+    """Run the policy and record batch size and NFE in the metrics."""
+    result = policy.act(obs, steps, candidates, deterministic, seed)
+    BATCH.observe(obs.shape[0])
+    NFE.observe(result.nfe)
+    return result
