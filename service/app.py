@@ -10,6 +10,7 @@ import hmac
 import logging
 import os
 import socket
+import sys
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI, HTTPException, Request
@@ -30,10 +31,22 @@ log = logging.getLogger("trfp.service")
 INSTANCE = os.environ.get("TRFP_INSTANCE") or socket.gethostname()
 
 
+def configure_logging(access_log: bool) -> None:
+    """Service logs and JSON access lines to stdout, unless the host app set handlers."""
+    logger = logging.getLogger("trfp")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stdout)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    logging.getLogger("trfp.access").setLevel(logging.INFO if access_log else logging.WARNING)
+
+
 @asynccontextmanager
 async def lifespan(app: FastAPI):
     """Read the settings and load the models once, before serving."""
     settings = Settings()
+    configure_logging(settings.access_log)
     registry = ModelRegistry(settings.model_dir, settings.ort_threads, settings.default_model)
     registry.load_all()
     app.state.settings, app.state.registry = settings, registry

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
+import uuid
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
+
+ACCESS_LOG = logging.getLogger("trfp.access")
 
 # One registry per process: /metrics serves it.
 REGISTRY = CollectorRegistry()
@@ -104,7 +108,9 @@ class BodyLimit:
 
 
 class Metrics:
-    """Counts requests by route template and status, and times them."""
+    """Counts requests by route template and status, times them, and writes one JSON
+    access-log line per request with its request id (``X-Request-Id``, taken from the
+    request or made here, and sent back)."""
 
     def __init__(self, app):
         self.app = app
@@ -114,16 +120,32 @@ class Metrics:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         started = time.perf_counter()
+        request_id = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"x-request-id"), None)
+        request_id = request_id or uuid.uuid4().hex
         status = {"code": 500}
 
         async def observing_send(event):
             if event["type"] == "http.response.start":
                 status["code"] = event["status"]
+                event["headers"] = [*event.get("headers", []), (b"x-request-id", request_id.encode("latin-1"))]
             await send(event)
 
         try:
             await self.app(scope, receive, observing_send)
         finally:
+            elapsed = time.perf_counter() - started
             route = getattr(scope.get("route"), "path", "unmatched")
             REQUESTS.labels(route, str(status["code"])).inc()
-            LATENCY.labels(route).observe(time.perf_counter() - started)
+            LATENCY.labels(route).observe(elapsed)
+            if ACCESS_LOG.isEnabledFor(logging.INFO):
+                client = scope.get("client") or ("", 0)
+                record = {
+                    "request_id": request_id,
+                    "method": scope["method"],
+                    "path": scope["path"],
+                    "route": route,
+                    "status": status["code"],
+                    "latency_ms": round(elapsed * 1e3, 3),
+                    "client": client[0],
+                }
+                ACCESS_LOG.info(json.dumps(record))

@@ -25,4 +25,5 @@ class Settings(BaseSettings):
     max_steps: int = Field(32, ge=1, description="largest 'steps' a request may ask for")
     max_candidates: int = Field(64, ge=1, description="largest 'candidates' a request may ask for")
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="largest request body in bytes (413 past it)")
+    access_log: bool = Field(True, description="one JSON line per request (request id, route, status, latency)")
     api_key: SecretStr | None = Field(None, description="if set, /act needs this key (X-API-Key or Bearer)")

@@ -354,3 +354,13 @@ def test_open_inference_protocol_v2(client):
         r = client.post(f"/v2/models/{MODEL}/infer", json=broken)
         assert r.status_code == 422 and words in r.json()["error"], (bad, r.text)
     assert client.post("/v2/models/nope/infer", json=body).status_code == 404
+
+
+def test_access_log_line_with_request_id_and_latency(client, caplog):
+    with caplog.at_level(logging.INFO, logger="trfp.access"):
+        r = client.post("/act", json={"observation": [0.0, 0.0]}, headers={"x-request-id": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+    line = json.loads([rec.message for rec in caplog.records if rec.name == "trfp.access"][-1])
+    assert line["request_id"] == "abc-123" and line["route"] == "/act" and line["status"] == 200
+    assert line["latency_ms"] > 0
+    assert len(client.get("/healthz").headers["x-request-id"]) == 32  # made here when absent
