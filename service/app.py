@@ -94,17 +94,18 @@ async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONRes
     )
 
 
-def registry_of(request: Request) -> ModelRegistry:
+# Dependencies are async: FastAPI would run a sync one in the thread pool, a hop per request.
+async def registry_of(request: Request) -> ModelRegistry:
     """The loaded models."""
     return request.app.state.registry
 
 
-def settings_of(request: Request) -> Settings:
+async def settings_of(request: Request) -> Settings:
     """The service settings."""
     return request.app.state.settings
 
 
-def require_api_key(request: Request, settings: Settings = Depends(settings_of)) -> None:
+async def require_api_key(request: Request, settings: Settings = Depends(settings_of)) -> None:
     """401 unless the request carries the configured key (constant-time comparison)."""
     if settings.api_key is None:
         return
