@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from fastapi import HTTPException
 from fastapi.exceptions import RequestValidationError
+from starlette.concurrency import run_in_threadpool
 
 from service.middleware import BATCH, NFE
 from service.policy import Actions, OnnxPolicy
@@ -56,11 +57,21 @@ def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field:
     return obs
 
 
-def act_and_record(
-    policy: OnnxPolicy, obs: np.ndarray, steps: int, candidates: int, deterministic: bool, seed: int | None
+async def act_and_record(
+    request_state,
+    policy: OnnxPolicy,
+    obs: np.ndarray,
+    steps: int,
+    candidates: int,
+    deterministic: bool,
+    seed: int | None,
 ) -> Actions:
-    """Run the policy and record batch size and NFE in the metrics."""
-    result = policy.act(obs, steps, candidates, deterministic, seed)
+    """Run the policy (through the batcher when batching is on) and record the metrics."""
+    batcher = getattr(request_state, "batcher", None)
+    if batcher is not None:
+        result = await batcher.act(policy, obs, steps, candidates, deterministic, seed)
+    else:
+        result = await run_in_threadpool(policy.act, obs, steps, candidates, deterministic, seed)
     BATCH.observe(obs.shape[0])
     NFE.observe(result.nfe)
     return result

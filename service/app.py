@@ -20,6 +20,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.acting import act_and_record, find_model, observation_batch, sampler_settings
+from service.batching import Batcher
 from service.middleware import REGISTRY, BodyLimit, InstanceHeader, Metrics
 from service.oip import build_router
 from service.registry import ModelRegistry
@@ -50,6 +51,7 @@ async def lifespan(app: FastAPI):
     registry = ModelRegistry(settings.model_dir, settings.ort_threads, settings.default_model)
     registry.load_all()
     app.state.settings, app.state.registry = settings, registry
+    app.state.batcher = Batcher(settings.batch_max_rows, settings.batch_wait_us) if settings.batching else None
     yield
 
 
@@ -176,7 +178,8 @@ def model_card(name: str, registry: ModelRegistry = Depends(registry_of)) -> dic
     responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
     dependencies=[Depends(require_api_key)],
 )
-def act(
+async def act(
+    request: Request,
     body: ActRequest,
     registry: ModelRegistry = Depends(registry_of),
     settings: Settings = Depends(settings_of),
@@ -187,7 +190,7 @@ def act(
     single = body.observation is not None
     field = "observation" if single else "observations"
     obs = observation_batch(policy, settings, [body.observation] if single else body.observations, field, single)
-    result = act_and_record(policy, obs, steps, candidates, body.deterministic, body.seed)
+    result = await act_and_record(request.app.state, policy, obs, steps, candidates, body.deterministic, body.seed)
     common = dict(model=name, steps=steps, candidates=candidates, deterministic=body.deterministic, nfe=result.nfe)
     if single:
         return ActResponse(**common, action=result.actions[0].tolist(), q_value=float(result.q_values[0]))

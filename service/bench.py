@@ -4,8 +4,8 @@
 
 Starts, on 127.0.0.1, the real service (``uvicorn service.app:app``) and a bare FastAPI
 app whose one endpoint only parses and echoes a payload of the same shape
-(``uvicorn service.bench:echo_app``), drives both with the same keep-alive httpx client,
-and reports p50/p99 latency and throughput at concurrency 1 and 16 for ``/act`` with
+(``uvicorn service.bench:echo_app``), and the service with batching off; drives all
+three with the same keep-alive httpx client, and reports p50/p99 latency and throughput at concurrency 1 and 16 for ``/act`` with
 (K=1, N=4), (K=4, N=4) and a batch of 256 observations at (K=1, N=4), plus ONNX
 Runtime's own compute time for the same calls, measured in process.
 """
@@ -211,11 +211,15 @@ def main(argv: list[str] | None = None) -> int:
     }
     env = {"TRFP_MODEL_DIR": str(args.model_dir), "TRFP_ACCESS_LOG": "false", "TRFP_ECHO_ACT_DIM": str(card.act_dim)}
     results: dict = {"model": model, "obs_dim": card.obs_dim, "cases": {}}
-    with Server("service.app:app", env) as service, Server("service.bench:echo_app", env) as bare:
+    with (
+        Server("service.app:app", env) as service,
+        Server("service.app:app", env | {"TRFP_BATCHING": "false"}) as unbatched,
+        Server("service.bench:echo_app", env) as bare,
+    ):
         for name, body in cases.items():
             rows = len(body.get("observations") or [1])
             case = {"ort_compute_ms": ort_compute_ms(args.model_dir, model, body)}
-            for label, server in (("service", service), ("echo", bare)):
+            for label, server in (("service", service), ("no batching", unbatched), ("echo", bare)):
                 case[label] = {
                     "c1": sequential(server.url, body, args.requests),
                     "c16": concurrent(server.url, body, 16, args.seconds),
@@ -231,18 +235,18 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(results))
         return 0
     print(f"model {model} (obs_dim {card.obs_dim}), service vs bare FastAPI echo on 127.0.0.1")
-    head = f"{'case':20}{'':8}{'p50 ms':>9}{'p99 ms':>9}{'req/s':>9}{'c16 p50':>9}{'c16 req/s':>11}{'errors':>8}"
+    head = f"{'case':20}{'':12}{'p50 ms':>9}{'p99 ms':>9}{'req/s':>9}{'c16 p50':>9}{'c16 req/s':>11}{'errors':>8}"
     print(head)
     for name, case in results["cases"].items():
-        for label in ("service", "echo"):
+        for label in ("service", "no batching", "echo"):
             c1, c16 = case[label]["c1"], case[label]["c16"]
             print(
-                f"{name:20}{label:8}{c1['p50_ms']:9.2f}{c1['p99_ms']:9.2f}{c1['requests_per_s']:9.0f}"
+                f"{name:20}{label:12}{c1['p50_ms']:9.2f}{c1['p99_ms']:9.2f}{c1['requests_per_s']:9.0f}"
                 f"{c16['p50_ms']:9.2f}{c16['requests_per_s']:11.0f}{c16['errors']:8d}"
             )
         print(
-            f"{'':20}ratios: p50 c1 {case['p50_ratio_c1']:.2f}x, throughput c16 {case['throughput_ratio_c16']:.2f}x; "
-            f"ORT compute {case['ort_compute_ms']:.3f} ms/call"
+            f"{'':20}service/echo: p50 c1 {case['p50_ratio_c1']:.2f}x, "
+            f"throughput c16 {case['throughput_ratio_c16']:.2f}x; ORT compute {case['ort_compute_ms']:.3f} ms/call"
         )
     return 0
 

@@ -127,7 +127,8 @@ def build_router(require_api_key) -> APIRouter:
         responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
         dependencies=[Depends(require_api_key)],
     )
-    def infer(
+    async def infer(
+        request: Request,
         name: str,
         body: InferRequest,
         registry: ModelRegistry = Depends(_registry),
@@ -152,7 +153,9 @@ def build_router(require_api_key) -> APIRouter:
         if rows.shape[0] == 0:
             raise invalid("inputs.0.data", "the input holds no observation")
         obs = observation_batch(policy, settings, rows.tolist(), "inputs.0.data", single=len(shape) == 1)
-        result = act_and_record(policy, obs, steps, candidates, params.deterministic, params.seed)
+        result = await act_and_record(
+            request.app.state, policy, obs, steps, candidates, params.deterministic, params.seed
+        )
         batch = obs.shape[0]
         return InferResponse(
             model_name=name,

@@ -95,18 +95,30 @@ class OnnxPolicy:
         """The sampler steps of a request (``model_format.transport_plan``)."""
         return transport_plan(steps, self.card.sampler, stochastic=not deterministic)
 
+    def noise(
+        self, batch: int, steps: int, candidates: int, deterministic: bool, seed: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The base and tail noise one request draws (``draw_noise``)."""
+        n_tail = sum(s.noisy for s in self.plan(steps, deterministic))
+        return draw_noise(seed, batch, candidates, self.card.act_dim, n_tail)
+
     def act(
         self, obs: np.ndarray, steps: int, candidates: int, deterministic: bool = True, seed: int | None = None
     ) -> Actions:
         """Actions for a batch of observations [B, obs_dim] (float32, already validated)."""
+        u0, eps = self.noise(obs.shape[0], steps, candidates, deterministic, seed)
+        return self.act_with_noise(obs, u0, eps, steps, deterministic)
+
+    def act_with_noise(
+        self, obs: np.ndarray, u0: np.ndarray, eps: np.ndarray, steps: int, deterministic: bool
+    ) -> Actions:
+        """Actions from given noise: u0 [B, N, A], tail noise eps [n_tail, B, N, A]."""
         plan = self.plan(steps, deterministic)
-        n_tail = sum(s.noisy for s in plan)
-        u0, eps = draw_noise(seed, obs.shape[0], candidates, self.card.act_dim, n_tail)
         if deterministic:
             actions, q = self.policy.run(None, {"obs": obs, "noise": u0, "steps": np.array(steps, np.int64)})
         else:
             actions, q = self.sample_with_step_graph(obs, u0, plan, eps)
-        return Actions(actions, q, actor_evaluations(plan) * candidates)
+        return Actions(actions, q, actor_evaluations(plan) * u0.shape[1])
 
     def velocity_sigma(self, obs: np.ndarray, u: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """One evaluation of ``actor.onnx`` at time ``t`` for every row."""

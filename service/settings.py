@@ -25,5 +25,12 @@ class Settings(BaseSettings):
     max_steps: int = Field(32, ge=1, description="largest 'steps' a request may ask for")
     max_candidates: int = Field(64, ge=1, description="largest 'candidates' a request may ask for")
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="largest request body in bytes (413 past it)")
+    batching: bool = Field(True, description="merge concurrent /act calls of one model and setting into one call")
+    batch_max_rows: int = Field(
+        64, ge=1, description="most observations in one merged call (a larger request runs alone)"
+    )
+    batch_wait_us: int = Field(
+        0, ge=0, le=1_000_000, description="hold a batch this long for more requests (0: a lone request never waits)"
+    )
     access_log: bool = Field(True, description="one JSON line per request (request id, route, status, latency)")
     api_key: SecretStr | None = Field(None, description="if set, /act needs this key (X-API-Key or Bearer)")

@@ -364,3 +364,47 @@ def test_access_log_line_with_request_id_and_latency(client, caplog):
     assert line["request_id"] == "abc-123" and line["route"] == "/act" and line["status"] == 200
     assert line["latency_ms"] > 0
     assert len(client.get("/healthz").headers["x-request-id"]) == 32  # made here when absent
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_model, deterministic):
+    import asyncio
+
+    from service.batching import Batcher
+    from service.policy import OnnxPolicy
+
+    policy = OnnxPolicy(tiny_model)
+    rng = np.random.default_rng(0)
+    requests = [(rng.standard_normal((int(rng.integers(1, 4)), 2)).astype(np.float32), 100 + i) for i in range(24)]
+
+    async def run(batcher):
+        return await asyncio.gather(*(batcher.act(policy, obs, 2, 3, deterministic, seed) for obs, seed in requests))
+
+    batcher = Batcher(max_rows=16)
+    results = asyncio.run(run(batcher))
+    assert batcher.calls < len(requests)  # merged
+    for (obs, seed), result in zip(requests, results):
+        alone = policy.act(obs, 2, 3, deterministic, seed)
+        np.testing.assert_allclose(result.actions, alone.actions, atol=1e-6)
+        np.testing.assert_allclose(result.q_values, alone.q_values, atol=1e-5)
+        assert result.nfe == alone.nfe
+    # A lone request runs at once, in one call of its own.
+    lone = Batcher(max_rows=16)
+    asyncio.run(lone.act(policy, requests[0][0], 1, 1, True, 0))
+    assert lone.calls == 1
+
+
+def test_concurrent_clients_each_get_their_own_actions(live_server):
+    import asyncio
+
+    bodies = [{"observation": [0.1 * i, -0.05 * i], "seed": i, "steps": 1} for i in range(32)]
+
+    async def fire():
+        async with httpx.AsyncClient(base_url=live_server, timeout=30) as http:
+            return await asyncio.gather(*(http.post("/act", json=b) for b in bodies))
+
+    replies = asyncio.run(fire())
+    with httpx.Client(base_url=live_server, timeout=30) as http:
+        for body, reply in zip(bodies, replies):
+            assert reply.status_code == 200
+            assert reply.json()["action"] == http.post("/act", json=body).json()["action"]

@@ -1,0 +1,87 @@
+"""Dynamic batching: concurrent requests for the same model and sampler settings share
+one ONNX Runtime call.
+
+A request that finds no call in flight for its key runs at once (a lone request is
+never delayed). Requests that arrive while a call runs wait for it and then go together,
+up to ``max_rows`` observations per call. ``max_wait_us`` > 0 additionally holds the
+first request that long to gather more (Triton's ``max_queue_delay_microseconds``):
+more throughput under load, more latency for everyone.
+
+Each request draws its own noise before it is queued, so its actions are exactly those
+it would get alone (same seed, same actions).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections import defaultdict, deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.policy import Actions, OnnxPolicy
+
+
+@dataclass
+class _Pending:
+    obs: np.ndarray
+    u0: np.ndarray
+    eps: np.ndarray
+    future: asyncio.Future
+
+
+class Batcher:
+    """Merges concurrent ``act`` calls per (model, steps, candidates, deterministic)."""
+
+    def __init__(self, max_rows: int, max_wait_us: int = 0):
+        self.max_rows, self.max_wait_s = max_rows, max_wait_us / 1e6
+        self._queues: dict[tuple, deque[_Pending]] = defaultdict(deque)
+        self._running: set[tuple] = set()
+        self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
+
+    async def act(
+        self, policy: OnnxPolicy, obs: np.ndarray, steps: int, candidates: int, deterministic: bool, seed: int | None
+    ) -> Actions:
+        """This request's actions, computed in a shared call when others are waiting."""
+        u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
+        key = (id(policy), steps, candidates, deterministic)
+        future = asyncio.get_running_loop().create_future()
+        self._queues[key].append(_Pending(obs, u0, eps, future))
+        if key not in self._running:
+            self._running.add(key)
+            asyncio.create_task(self._drain(key, policy, steps, deterministic))
+        return await future
+
+    async def _drain(self, key: tuple, policy: OnnxPolicy, steps: int, deterministic: bool) -> None:
+        queue = self._queues[key]
+        loop = asyncio.get_running_loop()
+        try:
+            if self.max_wait_s > 0:
+                await asyncio.sleep(self.max_wait_s)
+            while queue:
+                group, rows = [], 0
+                while queue and (not group or rows + len(queue[0].obs) <= self.max_rows):
+                    group.append(queue.popleft())
+                    rows += len(group[-1].obs)
+                obs = np.concatenate([p.obs for p in group])
+                u0 = np.concatenate([p.u0 for p in group])
+                eps = np.concatenate([p.eps for p in group], axis=1)
+                self.calls += 1
+                try:
+                    # ONNX Runtime releases the GIL: the event loop keeps accepting requests.
+                    result = await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
+                except Exception as exc:  # hand the failure to every waiting request
+                    for p in group:
+                        if not p.future.done():
+                            p.future.set_exception(exc)
+                    continue
+                start = 0
+                for p in group:
+                    end = start + len(p.obs)
+                    if not p.future.done():
+                        p.future.set_result(Actions(result.actions[start:end], result.q_values[start:end], result.nfe))
+                    start = end
+        finally:
+            self._running.discard(key)
+            if not queue:
+                self._queues.pop(key, None)
