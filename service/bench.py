@@ -6,8 +6,9 @@ Starts, on 127.0.0.1, the real service (``uvicorn service.app:app``) and a bare 
 app whose one endpoint only parses and echoes a payload of the same shape
 (``uvicorn service.bench:echo_app``), and the service with batching off; drives all
 three with the same keep-alive httpx client, and reports p50/p99 latency and throughput
-at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4) and a batch of 256 observations at (K=1, N=4), plus ONNX
-Runtime's own compute time for the same calls, measured in process.
+at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4) and a batch of 256
+observations at (K=1, N=4), plus ONNX Runtime's own compute time for the same calls,
+measured in process.
 """
 
 from __future__ import annotations
