@@ -146,8 +146,10 @@ async def _concurrent(url: str, body: dict, clients: int, seconds: float) -> dic
             nonlocal errors
             while time.perf_counter() < stop:
                 t = time.perf_counter()
-                r = await client.post("/act", content=payload, headers=headers)
-                if r.status_code != 200:
+                try:
+                    r = await client.post("/act", content=payload, headers=headers)
+                    errors += r.status_code != 200
+                except httpx.HTTPError:
                     errors += 1
                 latencies.append(time.perf_counter() - t)
 
@@ -194,6 +196,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default=None, help="model to drive (default: Walker2d-v5 if shipped, else the largest)")
     p.add_argument("--requests", type=int, default=400, help="requests per case at concurrency 1")
     p.add_argument("--seconds", type=float, default=5.0, help="duration of each concurrency-16 case")
+    p.add_argument(
+        "--load", type=float, default=0.0, metavar="SECONDS", help="only a load test of --clients for SECONDS"
+    )
+    p.add_argument("--clients", type=int, default=32, help="concurrent clients of the load test")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
 
@@ -211,6 +217,19 @@ def main(argv: list[str] | None = None) -> int:
         "batch 256 K=1 N=4": {"model": model, "observations": batch, "steps": 1, "candidates": 4},
     }
     env = {"TRFP_MODEL_DIR": str(args.model_dir), "TRFP_ACCESS_LOG": "false", "TRFP_ECHO_ACT_DIM": str(card.act_dim)}
+    if args.load > 0:
+        with Server("service.app:app", env) as service:
+            result = concurrent(service.url, cases["act K=1 N=4"], args.clients, args.load)
+        result |= {"model": model, "clients": args.clients, "seconds": args.load}
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print(
+                f"load: {args.clients} clients for {args.load:.0f} s on /act (K=1, N=4, {model}): "
+                f"{result['requests']} requests, {result['errors']} errors, p50 {result['p50_ms']:.2f} ms, "
+                f"p99 {result['p99_ms']:.2f} ms, {result['requests_per_s']:.0f} req/s"
+            )
+        return 1 if result["errors"] else 0
     results: dict = {"model": model, "obs_dim": card.obs_dim, "cases": {}}
     with (
         Server("service.app:app", env) as service,
