@@ -17,6 +17,7 @@ from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.acting import act_and_record, find_model, observation_batch, sampler_settings
@@ -46,7 +47,13 @@ def configure_logging(access_log: bool) -> None:
 @asynccontextmanager
 async def lifespan(app: FastAPI):
     """Read the settings and load the models once, before serving."""
-    settings = Settings()
+    try:
+        settings = Settings()
+    except ValidationError as exc:  # a bad TRFP_* variable: say which, then stop
+        problems = "; ".join(f"TRFP_{str(e['loc'][0]).upper()}: {e['msg']}" for e in exc.errors())
+        configure_logging(False)
+        log.error("invalid settings: %s", problems)
+        raise SystemExit(f"invalid settings: {problems}") from None
     configure_logging(settings.access_log)
     registry = ModelRegistry(settings.model_dir, settings.ort_threads, settings.default_model)
     registry.load_all()
