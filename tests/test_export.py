@@ -139,3 +139,26 @@ def test_failed_export_keeps_the_existing_model(tiny_run, tiny_model, tmp_path):
     (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
     proc = run_module("training.export", str(run), "--out", str(out))
     assert proc.returncode == 2 and (out / "model.json").read_text() == before
+
+
+def test_critic_with_its_own_sizes_exports_with_parity(tmp_path):
+    from tests.conftest import TINY
+
+    run = tmp_path / "run"
+    run_module(
+        "training.train",
+        *TINY,
+        "--steps",
+        "250",
+        "--critic-hidden-sizes",
+        "16",
+        "16",
+        "16",
+        "--out",
+        str(run),
+        check=True,
+    )
+    card = export_run(run, tmp_path / "m")  # export itself checks ONNX against PyTorch
+    assert card.training.config["critic_hidden_sizes"] == [16, 16, 16]
+    policy = OnnxPolicy(tmp_path / "m")
+    assert policy.act(np.zeros((2, 2), np.float32), 1, 4).actions.shape == (2, 2)

@@ -33,7 +33,8 @@ def test_tiny_run_writes_a_complete_run_folder(tiny_run):
 def test_help_lists_every_hyperparameter():
     out = run_module("training.train", "--help", check=True).stdout
     for flag in [
-        "--hidden-sizes", "--batch-size", "--learning-starts", "--eval-every", "--eval-episodes", "--device",
+        "--hidden-sizes", "--critic-hidden-sizes", "--batch-size", "--learning-starts", "--eval-every",
+        "--eval-episodes", "--device",
         "--resume", "--flow-steps", "--tail-steps", "--solver", "--fm-weight", "--no-straightening",
         "--eval-candidates", "--gamma", "--buffer-size", "--actor-lr", "--critic-lr", "--alpha-lr",
         "--target-entropy", "--tau",

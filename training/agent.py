@@ -44,9 +44,8 @@ class TRFPAgent:
         high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
         self.action_scale, self.action_bias = (high - low) / 2.0, (high + low) / 2.0
 
-        hidden = tuple(config.hidden_sizes)
-        self.actor = FlowActor(obs_dim, self.act_dim, hidden).to(device)
-        self.critic = TwinCritic(obs_dim, self.act_dim, hidden).to(device)
+        self.actor = FlowActor(obs_dim, self.act_dim, tuple(config.hidden_sizes)).to(device)
+        self.critic = TwinCritic(obs_dim, self.act_dim, config.critic_sizes).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(np.log(config.init_alpha), dtype=torch.float32, device=device)
         self.log_alpha.requires_grad_(True)

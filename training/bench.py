@@ -37,9 +37,9 @@ def trfp_update_flops(config: TrainConfig, obs_dim: int, act_dim: int) -> float:
     critic forward + backward, actor tail forward + backward through critics used as
     constants (input gradient only), and the straightening forward + backward.
     """
-    b, hidden = config.batch_size, list(config.hidden_sizes)
-    actor = 2 * mlp_macs([obs_dim + act_dim + 17, *hidden, 2 * act_dim])  # FLOPs per row
-    critic = 2 * 2 * mlp_macs([obs_dim + act_dim, *hidden, 1])  # twin
+    b = config.batch_size
+    actor = 2 * mlp_macs([obs_dim + act_dim + 17, *config.hidden_sizes, 2 * act_dim])  # FLOPs per row
+    critic = 2 * 2 * mlp_macs([obs_dim + act_dim, *config.critic_sizes, 1])  # twin
     cut = gradient_cut(config.flow_steps, config.tail_steps)
     prefix_evals = sum(2 if config.solver == "heun" else 1 for _ in range(cut))
     tail_evals = config.flow_steps - cut

@@ -23,8 +23,9 @@ class TrainConfig:
     env: str = _opt("Hopper-v5", "Gymnasium env id with a Box action space")
     steps: int = _opt(1_000_000, "total env steps")
     seed: int = _opt(0, "seed of torch, numpy, the env and the action space")
-    hidden_sizes: tuple[int, ...] = _opt(
-        (256, 256, 256), "hidden layer widths of actor and critics (appendix: 3x256 Mish)"
+    hidden_sizes: tuple[int, ...] = _opt((256, 256, 256), "hidden layer widths of the actor (appendix: 3x256 Mish)")
+    critic_hidden_sizes: tuple[int, ...] | None = _opt(
+        None, "hidden layer widths of each critic (appendix: 3x256 Mish; default: as --hidden-sizes)"
     )
     batch_size: int = _opt(256, "minibatch size (appendix: 256)")
     buffer_size: int = _opt(1_000_000, "replay buffer capacity (appendix: 1e6)")
@@ -60,6 +61,11 @@ class TrainConfig:
                 f"--tail-steps (L={self.tail_steps}) must not exceed --flow-steps (K={self.flow_steps})",
             ),
             (len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1, "--hidden-sizes must be positive widths"),
+            (
+                self.critic_hidden_sizes is None
+                or (len(self.critic_hidden_sizes) >= 1 and min(self.critic_hidden_sizes) >= 1),
+                "--critic-hidden-sizes must be positive widths",
+            ),
             (self.batch_size >= 1, "--batch-size must be at least 1"),
             (self.buffer_size >= 1, "--buffer-size must be at least 1"),
             (0.0 <= self.gamma <= 1.0, "--gamma must lie in [0, 1]"),
@@ -83,7 +89,13 @@ class TrainConfig:
         """JSON-ready dict (tuples become lists)."""
         out = dataclasses.asdict(self)
         out["hidden_sizes"] = list(self.hidden_sizes)
+        out["critic_hidden_sizes"] = None if self.critic_hidden_sizes is None else list(self.critic_hidden_sizes)
         return out
+
+    @property
+    def critic_sizes(self) -> tuple[int, ...]:
+        """The critics' hidden widths (the actor's unless set)."""
+        return tuple(self.critic_hidden_sizes or self.hidden_sizes)
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
@@ -93,8 +105,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
         data = dict(data)
-        if "hidden_sizes" in data:
-            data["hidden_sizes"] = tuple(data["hidden_sizes"])
+        for key in ("hidden_sizes", "critic_hidden_sizes"):
+            if data.get(key) is not None:
+                data[key] = tuple(data[key])
         return cls(**data)
 
 
@@ -124,7 +137,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         if hint is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
             kwargs["help"] = help_text
-        elif hint == tuple[int, ...]:
+        elif hint in (tuple[int, ...], tuple[int, ...] | None):
             kwargs.update(type=int, nargs="+")
         elif hint == float | None:
             kwargs["type"] = float
@@ -136,5 +149,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """Build a ``TrainConfig`` from parsed flags."""
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
-    values["hidden_sizes"] = tuple(values["hidden_sizes"])
+    for key in ("hidden_sizes", "critic_hidden_sizes"):
+        if values[key] is not None:
+            values[key] = tuple(values[key])
     return TrainConfig(**values)

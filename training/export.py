@@ -90,7 +90,7 @@ def build_networks(config: TrainConfig, state: dict) -> tuple[FlowActor, TwinCri
     """The actor and critics of a checkpoint, in eval mode on the CPU."""
     obs_dim, act_dim = state["obs_dim"], len(state["action_low"])
     actor = FlowActor(obs_dim, act_dim, tuple(config.hidden_sizes))
-    critic = TwinCritic(obs_dim, act_dim, tuple(config.hidden_sizes))
+    critic = TwinCritic(obs_dim, act_dim, config.critic_sizes)
     actor.load_state_dict(state["agent"]["actor"])
     critic.load_state_dict(state["agent"]["critic"])
     return actor.eval(), critic.eval()
