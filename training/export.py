@@ -49,7 +49,11 @@ def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig
         state = load_checkpoint(run_dir)
     except Exception as exc:  # a corrupt file: say which, never a traceback
         raise UsageError(f"{run_dir}: cannot read the run ({type(exc).__name__}: {exc})") from None
-    if state.get("config") != config.to_dict():
+    try:
+        same = TrainConfig.from_dict(state.get("config", {})) == config  # defaults fill keys added later
+    except (TypeError, ValueError):
+        same = False
+    if not same:
         raise UsageError(f"{run_dir}: {CHECKPOINT_FILE} was written with another config than {CONFIG_FILE}")
     if not state.get("finished") and not allow_unfinished:
         raise UsageError(
