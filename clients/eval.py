@@ -47,6 +47,15 @@ def make_env(env_id: str, num_envs: int, record_video: Path | None):
             env = gym.make(env_id, render_mode="rgb_array")
         except TypeError:
             raise EvalError(f"{env_id} cannot render frames (no rgb_array render mode); drop --record-video") from None
+        try:  # headless machines may lack OpenGL: find out before any episode runs
+            env.reset(seed=0)
+            env.render()
+        except Exception as exc:
+            env.close()
+            raise EvalError(
+                f"cannot render frames here ({type(exc).__name__}: {exc}); try MUJOCO_GL=egl or osmesa, "
+                "or drop --record-video"
+            ) from None
         return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
     except gym.error.Error as exc:
         raise EvalError(f"unknown or unusable env id {env_id!r} ({exc})") from None

@@ -167,7 +167,7 @@ def test_record_video_writes_an_mp4(server, tmp_path):
     videos = tmp_path / "videos"
     args = ["--env", "InvertedPendulum-v5", "--url", server, "--episodes", "1", "--steps", "1", "--json"]
     proc = eval_cli(*args, "--record-video", str(videos))
-    if proc.returncode == 2 and "render" in proc.stderr.lower():
+    if proc.returncode == 2 and "cannot render frames here" in proc.stderr:
         pytest.skip(f"no headless OpenGL here: {proc.stderr.strip()}")
     assert proc.returncode == 0, proc.stderr
     (video,) = json.loads(proc.stdout)["videos"]
