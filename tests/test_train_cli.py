@@ -178,3 +178,18 @@ def test_agent_drives_every_mujoco_task_of_the_paper(env_id):
     metrics = agent.update(buffer.sample(4))
     assert all(torch.isfinite(v) for v in metrics.values())
     env.close()
+
+
+def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
+    sac = tmp_path / "sac"
+    args = ["--env", "MultiGoal-v0", "--steps", "300", "--learning-starts", "200", "--eval-every", "150"]
+    run_module(
+        "training.baselines", *args, "--eval-episodes", "2", "--hidden-sizes", "32", "32", "--out", str(sac), check=True
+    )
+    rows = read_metrics(sac)
+    assert [int(r["step"]) for r in rows] == [150, 300] and (sac / "sac.zip").exists()
+    out = tmp_path / "both.png"
+    run_module("training.plot", str(tiny_run), str(sac), "--out", str(out), check=True)
+    assert out.stat().st_size > 10_000
+    again = run_module("training.baselines", *args, "--out", str(sac))
+    assert again.returncode == 2 and "already exists" in again.stderr

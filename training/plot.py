@@ -25,6 +25,8 @@ def _label(run: Path) -> str:
     if not config_path.exists():
         return run.name
     config = json.loads(config_path.read_text())
+    if "algorithm" in config:  # a baseline run
+        return f"{config['env']} SAC"
     extras = []
     if not config.get("straightening", True):
         extras.append("no straightening")
@@ -32,7 +34,7 @@ def _label(run: Path) -> str:
         extras.append("no tail")
     if config.get("eval_candidates", 4) == 1:
         extras.append("N=1")
-    return config["env"] + (f" ({', '.join(extras)})" if extras else "")
+    return config["env"] + " TRFP" + (f" ({', '.join(extras)})" if extras else "")
 
 
 def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
@@ -45,7 +47,9 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
             raise ValueError(f"{folder} has no {METRICS_FILE}")
         curve = {"step": np.array([int(r["step"]) for r in rows])}
         for protocol in PROTOCOLS:
-            curve[protocol] = np.array([float(r[f"{protocol}_return_mean"]) for r in rows])
+            # A baseline run (training.baselines) has one protocol: drawn in both panels.
+            column = f"{protocol}_return_mean" if f"{protocol}_return_mean" in rows[0] else "return_mean"
+            curve[protocol] = np.array([float(r[column]) for r in rows])
         groups[_label(folder)].append(curve)
     return groups
 
