@@ -3,7 +3,8 @@ one ONNX Runtime call.
 
 A request that finds no call in flight for its key runs at once (a lone request is
 never delayed). Requests that arrive while a call runs wait for it and then go together,
-up to ``max_rows`` observations per call. ``max_wait_us`` > 0 additionally holds the
+up to ``max_rows`` observations per call; a request of ``max_rows`` or more runs at once,
+beside other calls. ``max_wait_us`` > 0 additionally holds the
 first request that long to gather more (Triton's ``max_queue_delay_microseconds``):
 more throughput under load, more latency for everyone.
 
@@ -44,6 +45,10 @@ class Batcher:
     ) -> Actions:
         """This request's actions, computed in a shared call when others are waiting."""
         u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
+        if obs.shape[0] >= self.max_rows:  # nothing to merge with: run now, beside other calls
+            self.calls += 1
+            loop = asyncio.get_running_loop()
+            return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
         key = (id(policy), steps, candidates, deterministic)
         future = asyncio.get_running_loop().create_future()
         self._queues[key].append(_Pending(obs, u0, eps, future))
