@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -162,3 +164,14 @@ def test_critic_with_its_own_sizes_exports_with_parity(tmp_path):
     assert card.training.config["critic_hidden_sizes"] == [16, 16, 16]
     policy = OnnxPolicy(tmp_path / "m")
     assert policy.act(np.zeros((2, 2), np.float32), 1, 4).actions.shape == (2, 2)
+
+
+def test_offline_evaluation_grid(tiny_model):
+    proc = run_module(
+        "training.evaluate", str(tiny_model), "--episodes", "2", "--steps", "1", "4", "--candidates", "1", "--json"
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)
+    assert [(r["steps"], r["candidates"], r["nfe"]) for r in rows] == [(1, 1, 1), (4, 1, 7)]
+    bad = run_module("training.evaluate", str(tiny_model.parent / "missing"))
+    assert bad.returncode == 2 and "cannot read model.json" in bad.stderr

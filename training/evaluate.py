@@ -1,0 +1,73 @@
+"""Evaluate a model folder offline (ONNX Runtime, no server) over a grid of K and N.
+
+    python -m training.evaluate models/Hopper-v5 --steps 4 1 --candidates 1 4 --episodes 10
+
+Uses the evaluation seeds of ``training.train`` (seed + 100000 + episode), the tail
+dropped as in the paper's evaluation; prints one row per (K, N) with the return's mean
+and std, and the NFE per action. ``--json`` prints the rows as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from model_format import ModelFolderError
+from training.envs import UsageError, make_env, run_episodes
+from training.train import EVAL_SEED_OFFSET
+
+
+def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:
+    """Return mean/std per (K, N), each over the same ``episodes`` seeds."""
+    from service.policy import OnnxPolicy
+
+    policy = OnnxPolicy(folder)
+    env = make_env(policy.card.env_id)
+    rows = []
+    for k in steps:
+        for n in candidates:
+            rng = np.random.default_rng(seed)
+
+            def act(obs, k=k, n=n, rng=rng):
+                return policy.act(obs[None].astype(np.float32), k, n, True, int(rng.integers(2**31))).actions[0]
+
+            results = run_episodes(env, act, episodes, seed + EVAL_SEED_OFFSET)
+            returns = np.array([r.ret for r in results])
+            nfe = policy.act(np.zeros((1, policy.card.obs_dim), np.float32), k, n).nfe
+            rows.append(
+                {"steps": k, "candidates": n, "nfe": nfe, "mean": float(returns.mean()), "std": float(returns.std())}
+            )
+    env.close()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; a bad folder or env prints one line and exits 2."""
+    p = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("model", type=Path, help="a model folder (model.json + ONNX files)")
+    p.add_argument("--steps", type=int, nargs="+", default=[4, 1])
+    p.add_argument("--candidates", type=int, nargs="+", default=[4, 1])
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        rows = evaluate_grid(args.model, args.steps, args.candidates, args.episodes, args.seed)
+    except (ModelFolderError, UsageError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    print(f"{args.model} over {args.episodes} episodes (tail dropped)")
+    for r in rows:
+        print(f"  K={r['steps']} N={r['candidates']:<3} NFE {r['nfe']:<4} return {r['mean']:.1f} +- {r['std']:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
