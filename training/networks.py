@@ -66,13 +66,11 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def time_features(t: torch.Tensor, frequencies: torch.Tensor | None = None) -> torch.Tensor:
-    """``t`` of shape [B, 1] -> [B, 1 + 2 * len(TIME_FREQUENCIES)] Fourier features.
+def time_features(t: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
+    """``t`` of shape [B, 1] -> [B, 1 + 2 * len(frequencies)] Fourier features.
 
     A small MLP tells the few sampler times apart far better from these than from raw t.
     """
-    if frequencies is None:
-        frequencies = torch.tensor(TIME_FREQUENCIES, dtype=t.dtype, device=t.device)
     wt = t * frequencies
     return torch.cat([t, torch.sin(wt), torch.cos(wt)], dim=-1)
 
@@ -80,7 +78,7 @@ def time_features(t: torch.Tensor, frequencies: torch.Tensor | None = None) -> t
 class FlowActor(nn.Module):
     """One time-conditioned network for both v_ode and v_sde (paper Sec. 4.1).
 
-    Input ``[obs, u, time_features(t)]``; output a velocity ``v`` and a noise scale
+    Input ``[obs, u, time_features(t, TIME_FREQUENCIES)]``; output a velocity ``v`` and a noise scale
     ``sigma`` for the stochastic tail. ``sigma`` is used only on tail steps; the
     straightening loss shapes ``v`` on the prefix times and the RL loss the tail times.
     """
