@@ -13,6 +13,8 @@ services:
       TRFP_MODEL_DIR: /models
       TRFP_DEFAULT_MODEL: ${TRFP_DEFAULT_MODEL:-InvertedPendulum-v5}
       TRFP_ORT_THREADS: ${TRFP_ORT_THREADS:-1}
+      # One thread per replica: the replicas already share the cores.
+      TRFP_ORT_WIDE_THREADS: ${TRFP_ORT_WIDE_THREADS:-1}
       TRFP_MAX_BATCH: ${TRFP_MAX_BATCH:-1024}
       TRFP_API_KEY: ${TRFP_API_KEY:-}
     volumes:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from fastapi import HTTPException
 from fastapi.exceptions import RequestValidationError
-from starlette.concurrency import run_in_threadpool
 
+from service.batching import run_policy
 from service.middleware import BATCH, NFE
 from service.policy import Actions, OnnxPolicy
 from service.registry import ModelRegistry
@@ -71,7 +71,8 @@ async def act_and_record(
     if batcher is not None:
         result = await batcher.act(policy, obs, steps, candidates, deterministic, seed)
     else:
-        result = await run_in_threadpool(policy.act, obs, steps, candidates, deterministic, seed)
+        u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
+        result = await run_policy(policy, obs, u0, eps, steps, deterministic)
     BATCH.observe(obs.shape[0])
     NFE.observe(result.nfe)
     return result

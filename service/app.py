@@ -55,7 +55,9 @@ async def lifespan(app: FastAPI):
         log.error("invalid settings: %s", problems)
         raise SystemExit(f"invalid settings: {problems}") from None
     configure_logging(settings.access_log)
-    registry = ModelRegistry(settings.model_dir, settings.ort_threads, settings.default_model)
+    registry = ModelRegistry(
+        settings.model_dir, settings.ort_threads, settings.default_model, settings.ort_wide_threads
+    )
     registry.load_all()
     app.state.settings, app.state.registry = settings, registry
     app.state.batcher = Batcher(settings.batch_max_rows, settings.batch_wait_us) if settings.batching else None
@@ -114,7 +116,7 @@ async def settings_of(request: Request) -> Settings:
     return request.app.state.settings
 
 
-async def require_api_key(request: Request, settings: Settings = Depends(settings_of)) -> None:
+def check_api_key(request: Request, settings: Settings) -> None:
     """401 unless the request carries the configured key (constant-time comparison)."""
     if settings.api_key is None:
         return
@@ -124,6 +126,43 @@ async def require_api_key(request: Request, settings: Settings = Depends(setting
         given = auth[7:].strip()
     if not hmac.compare_digest(given.encode(), settings.api_key.get_secret_value().encode()):
         raise HTTPException(401, "missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+
+
+async def require_api_key(request: Request, settings: Settings = Depends(settings_of)) -> None:
+    """``check_api_key`` as a dependency, for the admin routes."""
+    check_api_key(request, settings)
+
+
+# /act first: routes are matched in order, and it is the hot one.
+@app.post(
+    "/act",
+    tags=["act"],
+    response_model=ActResponse,
+    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
+)
+async def act(request: Request, body: ActRequest) -> Response:
+    """Sample actions for one observation or a batch."""
+    # The hot path: no dependencies to solve and no second validation of the reply
+    # (FastAPI would re-validate a returned model); pydantic's Rust core writes the JSON.
+    state = request.app.state
+    check_api_key(request, state.settings)
+    name, policy = find_model(state.registry, body.model)
+    steps, candidates = sampler_settings(policy, state.settings, body.steps, body.candidates)
+    single = body.observation is not None
+    field = "observation" if single else "observations"
+    rows = [body.observation] if single else body.observations
+    obs = observation_batch(policy, state.settings, rows, field, single)
+    result = await act_and_record(state, policy, obs, steps, candidates, body.deterministic, body.seed)
+    common = dict(model=name, steps=steps, candidates=candidates, deterministic=body.deterministic, nfe=result.nfe)
+    if single:
+        reply = ActResponse.model_construct(
+            **common, action=result.actions[0].tolist(), q_value=float(result.q_values[0])
+        )
+    else:
+        reply = ActResponse.model_construct(
+            **common, actions=result.actions.tolist(), q_values=result.q_values.tolist()
+        )
+    return Response(reply.model_dump_json(exclude_none=True), media_type="application/json")
 
 
 app.include_router(build_router(require_api_key))
@@ -175,30 +214,3 @@ def model_card(name: str, registry: ModelRegistry = Depends(registry_of)) -> dic
     """One model card (``model.json``)."""
     name, policy = find_model(registry, name)
     return policy.card.model_dump() | {"name": name}
-
-
-@app.post(
-    "/act",
-    tags=["act"],
-    response_model=ActResponse,
-    response_model_exclude_none=True,
-    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
-    dependencies=[Depends(require_api_key)],
-)
-async def act(
-    request: Request,
-    body: ActRequest,
-    registry: ModelRegistry = Depends(registry_of),
-    settings: Settings = Depends(settings_of),
-) -> ActResponse:
-    """Sample actions for one observation or a batch."""
-    name, policy = find_model(registry, body.model)
-    steps, candidates = sampler_settings(policy, settings, body.steps, body.candidates)
-    single = body.observation is not None
-    field = "observation" if single else "observations"
-    obs = observation_batch(policy, settings, [body.observation] if single else body.observations, field, single)
-    result = await act_and_record(request.app.state, policy, obs, steps, candidates, body.deterministic, body.seed)
-    common = dict(model=name, steps=steps, candidates=candidates, deterministic=body.deterministic, nfe=result.nfe)
-    if single:
-        return ActResponse(**common, action=result.actions[0].tolist(), q_value=float(result.q_values[0]))
-    return ActResponse(**common, actions=result.actions.tolist(), q_values=result.q_values.tolist())

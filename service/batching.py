@@ -2,7 +2,9 @@
 one ONNX Runtime call.
 
 A request that finds no call in flight for its key runs at once (a lone request is
-never delayed). Requests that arrive while a call runs wait for it and then go together,
+never delayed); a small one (``inline_max_work`` actor evaluations or fewer) even runs
+on the event loop itself, which is cheaper than a worker thread's round trip. Requests
+that arrive while a call runs in a worker thread wait for it and then go together,
 up to ``max_rows`` observations per call; a request of ``max_rows`` or more runs at once,
 beside other calls. ``max_wait_us`` > 0 additionally holds the
 first request that long to gather more (Triton's ``max_queue_delay_microseconds``):
@@ -20,7 +22,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model_format import actor_evaluations
 from service.policy import Actions, OnnxPolicy
+
+# Calls this small (rows x actor evaluations per action) run on the event loop itself:
+# ~0.2 ms of ONNX Runtime is cheaper than the ~0.1-0.3 ms round trip through a worker
+# thread, and the loop is held for no longer than parsing a large request would hold it.
+INLINE_MAX_WORK = 64
+
+
+def call_work(policy: OnnxPolicy, rows: int, steps: int, candidates: int, deterministic: bool) -> int:
+    """Actor evaluations of one call, rows x candidates counted."""
+    return rows * candidates * actor_evaluations(policy.plan(steps, deterministic))
+
+
+async def run_policy(policy: OnnxPolicy, obs, u0, eps, steps: int, deterministic: bool) -> Actions:
+    """``policy.act_with_noise``: inline when small, else in a worker thread (ONNX Runtime
+    releases the GIL, so the event loop keeps accepting requests meanwhile)."""
+    if call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic) <= INLINE_MAX_WORK:
+        return policy.act_with_noise(obs, u0, eps, steps, deterministic)
+    loop = asyncio.get_running_loop()
+    return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
 
 
 @dataclass
@@ -34,8 +56,10 @@ class _Pending:
 class Batcher:
     """Merges concurrent ``act`` calls per (model, steps, candidates, deterministic)."""
 
-    def __init__(self, max_rows: int, max_wait_us: int = 0):
+    def __init__(self, max_rows: int, max_wait_us: int = 0, inline_max_work: int = INLINE_MAX_WORK):
         self.max_rows, self.max_wait_s = max_rows, max_wait_us / 1e6
+        # Holding requests to gather more (max_wait_us > 0) and computing inline exclude each other.
+        self.inline_max_work = inline_max_work if max_wait_us == 0 else -1
         self._queues: dict[tuple, deque[_Pending]] = defaultdict(deque)
         self._running: set[tuple] = set()
         self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
@@ -47,9 +71,14 @@ class Batcher:
         u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
         if obs.shape[0] >= self.max_rows:  # nothing to merge with: run now, beside other calls
             self.calls += 1
-            loop = asyncio.get_running_loop()
-            return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
+            return await run_policy(policy, obs, u0, eps, steps, deterministic)
         key = (id(policy), steps, candidates, deterministic)
+        if (
+            key not in self._running
+            and call_work(policy, obs.shape[0], steps, candidates, deterministic) <= self.inline_max_work
+        ):
+            self.calls += 1  # small and alone: compute now, on the event loop (no task, no thread)
+            return policy.act_with_noise(obs, u0, eps, steps, deterministic)
         future = asyncio.get_running_loop().create_future()
         self._queues[key].append(_Pending(obs, u0, eps, future))
         if key not in self._running:
@@ -59,7 +88,6 @@ class Batcher:
 
     async def _drain(self, key: tuple, policy: OnnxPolicy, steps: int, deterministic: bool) -> None:
         queue = self._queues[key]
-        loop = asyncio.get_running_loop()
         try:
             if self.max_wait_s > 0:
                 await asyncio.sleep(self.max_wait_s)
@@ -73,8 +101,7 @@ class Batcher:
                 eps = np.concatenate([p.eps for p in group], axis=1)
                 self.calls += 1
                 try:
-                    # ONNX Runtime releases the GIL: the event loop keeps accepting requests.
-                    result = await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
+                    result = await run_policy(policy, obs, u0, eps, steps, deterministic)
                 except Exception as exc:  # hand the failure to every waiting request
                     for p in group:
                         if not p.future.done():

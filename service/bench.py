@@ -64,8 +64,9 @@ ECHO_ACT_DIM = int(os.environ.get("TRFP_ECHO_ACT_DIM", "6"))
 
 
 @echo_app.post("/act", response_model=EchoResponse, response_model_exclude_none=True)
-def echo(body: EchoRequest) -> EchoResponse:
-    """Echo: actions are the first act_dim observation values."""
+async def echo(body: EchoRequest) -> EchoResponse:
+    """Echo: actions are the first act_dim observation values (async: no thread-pool hop,
+    the fastest a FastAPI endpoint answers)."""
     common = dict(
         model=body.model or "echo", steps=body.steps or 1, candidates=body.candidates or 1, deterministic=True
     )

@@ -8,6 +8,7 @@ score the candidates with ``critic.onnx``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +48,19 @@ def session_options(threads: int) -> ort.SessionOptions:
     return options
 
 
+_UNSEEDED: dict[int, np.random.Generator] = {}
+
+
+def unseeded_rng() -> np.random.Generator:
+    """One generator per process for unseeded requests (a fresh one per request costs
+    ~40 us of OS entropy; keyed by pid so forked workers do not share a stream). numpy's
+    bit generators hold a lock, so threads may share it."""
+    pid = os.getpid()
+    if pid not in _UNSEEDED:
+        _UNSEEDED[pid] = np.random.default_rng()
+    return _UNSEEDED[pid]
+
+
 def draw_noise(
     seed: int | None, batch: int, candidates: int, act_dim: int, tail_steps: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -56,7 +70,7 @@ def draw_noise(
     single requests with seeds ``seed, seed + 1, ...``.
     """
     if seed is None:
-        rng = np.random.default_rng()
+        rng = unseeded_rng()
         u0 = rng.standard_normal((batch, candidates, act_dim), dtype=np.float32)
         eps = rng.standard_normal((tail_steps, batch, candidates, act_dim), dtype=np.float32)
         return u0, eps
@@ -69,18 +83,45 @@ def draw_noise(
     return u0, eps
 
 
-class OnnxPolicy:
-    """One model folder, loaded once; ``act`` is safe to call from many threads."""
+# Calls with at least this many actor evaluations (rows x candidates x steps) use the
+# wide sessions: a second thread pays off on large calls and costs ~0.1 ms on small ones.
+WIDE_MIN_WORK = 256
 
-    def __init__(self, folder: Path | str, threads: int = 1):
+
+@dataclass(frozen=True)
+class Sessions:
+    """One ONNX Runtime session per graph of a model folder."""
+
+    actor: ort.InferenceSession
+    critic: ort.InferenceSession
+    policy: ort.InferenceSession
+
+    @classmethod
+    def load(cls, folder: Path, threads: int) -> Sessions:
+        """The three graphs, each with ``threads`` intra-op threads."""
+        options, providers = session_options(threads), ["CPUExecutionProvider"]
+        return cls(
+            *(
+                ort.InferenceSession(str(folder / f), options, providers=providers)
+                for f in (ACTOR_FILE, CRITIC_FILE, POLICY_FILE)
+            )
+        )
+
+
+class OnnxPolicy:
+    """One model folder, loaded once; ``act`` is safe to call from many threads.
+
+    ``threads`` intra-op threads serve small calls; with ``wide_threads`` larger, a second
+    set of sessions with that many threads serves calls of ``WIDE_MIN_WORK`` or more.
+    """
+
+    def __init__(self, folder: Path | str, threads: int = 1, wide_threads: int | None = None):
         self.folder = Path(folder)
         self.fingerprint = card_fingerprint(self.folder)
         self.card: ModelCard = load_card(self.folder)  # checks every file's sha256
-        options = session_options(threads)
-        providers = ["CPUExecutionProvider"]
-        self.actor = ort.InferenceSession(str(self.folder / ACTOR_FILE), options, providers=providers)
-        self.critic = ort.InferenceSession(str(self.folder / CRITIC_FILE), options, providers=providers)
-        self.policy = ort.InferenceSession(str(self.folder / POLICY_FILE), options, providers=providers)
+        self.narrow = Sessions.load(self.folder, threads)
+        self.wide = Sessions.load(self.folder, wide_threads) if wide_threads and wide_threads > threads else self.narrow
+        self.actor, self.critic, self.policy = self.narrow.actor, self.narrow.critic, self.narrow.policy
         low = np.asarray(self.card.action.low, np.float32)
         high = np.asarray(self.card.action.high, np.float32)
         self.low, self.high = low, high
@@ -114,20 +155,29 @@ class OnnxPolicy:
     ) -> Actions:
         """Actions from given noise: u0 [B, N, A], tail noise eps [n_tail, B, N, A]."""
         plan = self.plan(steps, deterministic)
+        nfe = actor_evaluations(plan) * u0.shape[1]
+        sessions = self.wide if obs.shape[0] * nfe >= WIDE_MIN_WORK else self.narrow
         if deterministic:
-            actions, q = self.policy.run(None, {"obs": obs, "noise": u0, "steps": np.array(steps, np.int64)})
+            actions, q = sessions.policy.run(None, {"obs": obs, "noise": u0, "steps": np.array(steps, np.int64)})
         else:
-            actions, q = self.sample_with_step_graph(obs, u0, plan, eps)
-        return Actions(actions, q, actor_evaluations(plan) * u0.shape[1])
+            actions, q = self.sample_with_step_graph(obs, u0, plan, eps, sessions)
+        return Actions(actions, q, nfe)
 
-    def velocity_sigma(self, obs: np.ndarray, u: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    def velocity_sigma(
+        self, obs: np.ndarray, u: np.ndarray, t: float, sessions: Sessions | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One evaluation of ``actor.onnx`` at time ``t`` for every row."""
         t_col = np.full((u.shape[0], 1), t, np.float32)
-        velocity, sigma = self.actor.run(None, {"obs": obs, "u": u, "t": t_col})
+        velocity, sigma = (sessions or self.narrow).actor.run(None, {"obs": obs, "u": u, "t": t_col})
         return velocity, sigma
 
     def sample_with_step_graph(
-        self, obs: np.ndarray, noise: np.ndarray, plan: list[Step], tail_noise: np.ndarray | None = None
+        self,
+        obs: np.ndarray,
+        noise: np.ndarray,
+        plan: list[Step],
+        tail_noise: np.ndarray | None = None,
+        sessions: Sessions | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The sampler driven step by step in numpy, then Q-guided selection.
 
@@ -140,16 +190,16 @@ class OnnxPolicy:
         k = 0
         for step in plan:
             dt = np.float32(step.t1 - step.t0)
-            velocity, sigma = self.velocity_sigma(obs_rep, u, step.t0)
+            velocity, sigma = self.velocity_sigma(obs_rep, u, step.t0, sessions)
             if step.second_order:
-                v_end, _ = self.velocity_sigma(obs_rep, u + dt * velocity, step.t1)
+                v_end, _ = self.velocity_sigma(obs_rep, u + dt * velocity, step.t1, sessions)
                 velocity = np.float32(0.5) * (velocity + v_end)
             u = u + dt * velocity
             if step.noisy:
                 u = u + sigma * tail_noise[k].reshape(batch * n_cand, act_dim)
                 k += 1
         actions = np.clip(np.tanh(u) * self.scale + self.bias, self.low, self.high)
-        q1, q2 = self.critic.run(None, {"obs": obs_rep, "action": actions.astype(np.float32)})
+        q1, q2 = (sessions or self.narrow).critic.run(None, {"obs": obs_rep, "action": actions.astype(np.float32)})
         q = np.minimum(q1, q2).reshape(batch, n_cand)
         best = q.argmax(axis=1)
         rows = np.arange(batch)

@@ -14,8 +14,8 @@ log = logging.getLogger("trfp.service")
 class ModelRegistry:
     """Loaded policies by name, and the folders refused with the reason why."""
 
-    def __init__(self, model_dir: Path, threads: int, preferred_default: str):
-        self.model_dir, self.threads = Path(model_dir), threads
+    def __init__(self, model_dir: Path, threads: int, preferred_default: str, wide_threads: int | None = None):
+        self.model_dir, self.threads, self.wide_threads = Path(model_dir), threads, wide_threads
         self.preferred_default = preferred_default
         self.models: dict[str, OnnxPolicy] = {}
         self.refused: dict[str, str] = {}
@@ -50,7 +50,7 @@ class ModelRegistry:
                 if old is not None and old.fingerprint == fingerprint:
                     models[folder.name] = old  # unchanged: no reload
                     continue
-                models[folder.name] = OnnxPolicy(folder, self.threads)
+                models[folder.name] = OnnxPolicy(folder, self.threads, self.wide_threads)
             except ModelFolderError as exc:
                 refused[folder.name] = str(exc)
             except Exception as exc:  # ONNX Runtime refusing a corrupt graph, say

@@ -21,6 +21,9 @@ class Settings(BaseSettings):
         "InvertedPendulum-v5", description="model used when a request names none (else the first loaded)"
     )
     ort_threads: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per session")
+    ort_wide_threads: int = Field(
+        2, ge=1, description="threads of a second session per graph for large calls (>= 256 actor evaluations)"
+    )
     max_batch: int = Field(1024, ge=1, description="most observations in one /act request")
     max_steps: int = Field(32, ge=1, description="largest 'steps' a request may ask for")
     max_candidates: int = Field(64, ge=1, description="largest 'candidates' a request may ask for")

@@ -380,7 +380,7 @@ def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_m
     async def run(batcher):
         return await asyncio.gather(*(batcher.act(policy, obs, 2, 3, deterministic, seed) for obs, seed in requests))
 
-    batcher = Batcher(max_rows=16)
+    batcher = Batcher(max_rows=16, inline_max_work=0)  # every call through a worker thread
     results = asyncio.run(run(batcher))
     assert batcher.calls < len(requests)  # merged
     for (obs, seed), result in zip(requests, results):
@@ -388,10 +388,28 @@ def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_m
         np.testing.assert_allclose(result.actions, alone.actions, atol=1e-6)
         np.testing.assert_allclose(result.q_values, alone.q_values, atol=1e-5)
         assert result.nfe == alone.nfe
-    # A lone request runs at once, in one call of its own.
+    # A lone request runs at once, in one call of its own; a small one on the event loop.
     lone = Batcher(max_rows=16)
-    asyncio.run(lone.act(policy, requests[0][0], 1, 1, True, 0))
+    obs = requests[0][0]
+    result = asyncio.run(lone.act(policy, obs, 1, 1, True, 0))
     assert lone.calls == 1
+    np.testing.assert_allclose(result.actions, policy.act(obs, 1, 1, True, 0).actions, atol=1e-6)
+    # Small requests computed inline give the same actions as merged ones.
+    inline = Batcher(max_rows=16)
+    for (obs, seed), merged in zip(requests, asyncio.run(run(inline))):
+        np.testing.assert_allclose(merged.actions, policy.act(obs, 2, 3, deterministic, seed).actions, atol=1e-6)
+
+
+def test_wide_sessions_serve_large_calls_with_the_same_actions(tiny_model):
+    from service.policy import WIDE_MIN_WORK, OnnxPolicy
+
+    narrow, wide = OnnxPolicy(tiny_model, 1), OnnxPolicy(tiny_model, 1, wide_threads=2)
+    assert wide.wide is not wide.narrow and narrow.wide is narrow.narrow
+    obs = np.random.default_rng(1).standard_normal((WIDE_MIN_WORK, 2)).astype(np.float32)
+    for deterministic in (True, False):
+        a, b = narrow.act(obs, 2, 4, deterministic, 7), wide.act(obs, 2, 4, deterministic, 7)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
+        np.testing.assert_allclose(a.q_values, b.q_values, atol=1e-5)
 
 
 def test_concurrent_clients_each_get_their_own_actions(live_server):
