@@ -79,6 +79,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             deterministic=not args.stochastic,
             api_key=args.api_key,
             env=env,
+            encoding=args.encoding,
         ) as policy:
             with tqdm(total=args.episodes, desc=f"{policy.model} @ {args.url}", unit="ep", file=sys.stderr) as bar:
 
@@ -150,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stochastic", action="store_true", help="sample the full hybrid sampler (tail on)")
     p.add_argument("--num-envs", type=int, default=1, help="sub-envs of a vector env (one /act per step)")
     p.add_argument("--api-key", default=os.environ.get("TRFP_API_KEY"), help="API key (or TRFP_API_KEY)")
+    p.add_argument(
+        "--encoding", choices=("json", "raw"), default="json", help="raw: float32 bodies on /act/raw instead of JSON"
+    )
     p.add_argument("--record-video", type=Path, default=None, metavar="DIR", help="write an mp4 per episode")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p

@@ -25,7 +25,8 @@ class RemotePolicy:
     ``model=None`` uses the service's default model. ``steps``/``candidates``
     ``None`` use the service's defaults. When ``env`` (a Gymnasium env or vector env)
     is given, its observation and action sizes are checked against the model card.
-    Client-side latencies of ``/act`` are kept in ``latencies_s``.
+    Client-side latencies of ``/act`` are kept in ``latencies_s``. ``encoding="raw"``
+    sends and receives little-endian float32 (``POST /act/raw``) instead of JSON.
     """
 
     def __init__(
@@ -38,7 +39,11 @@ class RemotePolicy:
         api_key: str | None = None,
         env: Any = None,
         timeout_s: float = 10.0,
+        encoding: str = "json",
     ):
+        if encoding not in ("json", "raw"):
+            raise RemotePolicyError(f"encoding must be 'json' or 'raw', got {encoding!r}")
+        self.encoding = encoding
         self.url = url.rstrip("/")
         self.steps, self.candidates, self.deterministic = steps, candidates, deterministic
         headers = {"x-api-key": api_key} if api_key else {}
@@ -73,11 +78,15 @@ class RemotePolicy:
 
     def predict(self, obs: np.ndarray, seed: int | None = None) -> np.ndarray:
         """The action for one observation."""
+        if self.encoding == "raw":
+            return self._act_raw(np.asarray(obs, np.float32).reshape(1, -1), seed)[0]
         body = self._act({"observation": np.asarray(obs, np.float64).ravel().tolist()}, seed)
         return np.asarray(body["action"], np.float32)
 
     def predict_batch(self, obs_batch: np.ndarray, seed: int | None = None) -> np.ndarray:
         """Actions for a batch [B, obs_dim] in one request."""
+        if self.encoding == "raw":
+            return self._act_raw(np.asarray(obs_batch, np.float32).reshape(len(obs_batch), -1), seed)
         rows = np.asarray(obs_batch, np.float64).reshape(len(obs_batch), -1).tolist()
         return np.asarray(self._act({"observations": rows}, seed)["actions"], np.float32)
 
@@ -104,18 +113,44 @@ class RemotePolicy:
         self.served = {k: reply.get(k) for k in ("steps", "candidates", "deterministic")}
         return reply
 
+    def _act_raw(self, obs: np.ndarray, seed: int | None) -> np.ndarray:
+        params = {"model": self.model, "deterministic": str(self.deterministic).lower()}
+        for key, value in (("steps", self.steps), ("candidates", self.candidates), ("seed", seed)):
+            if value is not None:
+                params[key] = value
+        headers = {"content-type": "application/octet-stream", "x-trfp-shape": f"{obs.shape[0]},{obs.shape[1]}"}
+        started = time.perf_counter()
+        response = self._send("POST", "/act/raw", params=params, content=obs.astype("<f4").tobytes(), headers=headers)
+        self.latencies_s.append(time.perf_counter() - started)
+        if response.status_code != 200 or response.headers.get("content-type") != "application/octet-stream":
+            self._reply(response, "/act/raw")  # raises with the service's message
+        rows, act_dim = (int(v) for v in response.headers["x-trfp-shape"].split(","))
+        self.nfe = int(response.headers["x-trfp-nfe"])
+        self.served = {
+            "steps": int(response.headers["x-trfp-steps"]),
+            "candidates": int(response.headers["x-trfp-candidates"]),
+            "deterministic": self.deterministic,
+        }
+        return np.frombuffer(response.content, "<f4")[: rows * act_dim].reshape(rows, act_dim).astype(np.float32)
+
     def _get(self, path: str) -> dict:
         return self._request("GET", path)
 
     def _request(self, method: str, path: str, **kwargs) -> dict:
+        return self._reply(self._send(method, path, **kwargs), path)
+
+    def _send(self, method: str, path: str, **kwargs) -> httpx.Response:
         try:
-            response = self._http.request(method, path, **kwargs)
+            return self._http.request(method, path, **kwargs)
         except httpx.ConnectError:
             raise RemotePolicyError(f"cannot reach the policy service at {self.url} (is it running?)") from None
         except httpx.TimeoutException:
             raise RemotePolicyError(f"the policy service at {self.url} did not answer in time") from None
         except httpx.HTTPError as exc:
             raise RemotePolicyError(f"request to {self.url}{path} failed: {exc}") from None
+
+    def _reply(self, response: httpx.Response, path: str) -> dict:
+        """The JSON body of a 200; else ``RemotePolicyError`` with the service's message."""
         try:
             body = response.json()
         except ValueError:

@@ -57,6 +57,40 @@ def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field:
     return obs
 
 
+RAW_TYPE = "application/octet-stream"
+
+
+def raw_observations(policy: OnnxPolicy, settings: Settings, body: bytes, shape_header: str | None) -> np.ndarray:
+    """Observations sent as raw little-endian float32, row-major: [B, obs_dim] float32.
+
+    ``X-Trfp-Shape: B,obs_dim``, when sent, is checked against the model and the body.
+    """
+    obs_dim = policy.card.obs_dim
+    if len(body) % 4:
+        raise invalid("body", f"{len(body)} bytes are not a whole number of float32 values (4 bytes each)")
+    values = len(body) // 4
+    if shape_header is not None:
+        try:
+            rows, cols = (int(part) for part in shape_header.split(","))
+        except ValueError:
+            raise invalid("x-trfp-shape", f"expected 'B,{obs_dim}' (two integers), got {shape_header!r}") from None
+        if cols != obs_dim:
+            raise invalid("x-trfp-shape", f"model {policy.name} expects {obs_dim} numbers per observation, got {cols}")
+        if rows * cols != values:
+            raise invalid("x-trfp-shape", f"shape {rows},{cols} holds {rows * cols} values, the body {values}")
+    if values == 0:
+        raise invalid("body", "the body holds no observation")
+    if values % obs_dim:
+        raise invalid("body", f"{values} float32 values are not whole observations of {obs_dim} (model {policy.name})")
+    rows = values // obs_dim
+    if rows > settings.max_batch:
+        raise invalid("body", f"a batch holds at most {settings.max_batch} observations, got {rows}")
+    obs = np.frombuffer(body, dtype="<f4").reshape(rows, obs_dim).astype(np.float32, copy=False)
+    if not np.isfinite(obs).all():
+        raise invalid("body", "observation values must be finite float32 numbers")
+    return obs
+
+
 async def act_and_record(
     request_state,
     policy: OnnxPolicy,

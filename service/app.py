@@ -13,14 +13,21 @@ import socket
 import sys
 from contextlib import asynccontextmanager
 
-from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.acting import act_and_record, find_model, observation_batch, sampler_settings
+from service.acting import (
+    RAW_TYPE,
+    act_and_record,
+    find_model,
+    observation_batch,
+    raw_observations,
+    sampler_settings,
+)
 from service.batching import Batcher
 from service.middleware import REGISTRY, BodyLimit, InstanceHeader, Metrics
 from service.oip import build_router
@@ -163,6 +170,53 @@ async def act(request: Request, body: ActRequest) -> Response:
             **common, actions=result.actions.tolist(), q_values=result.q_values.tolist()
         )
     return Response(reply.model_dump_json(exclude_none=True), media_type="application/json")
+
+
+@app.post(
+    "/act/raw",
+    tags=["act"],
+    response_class=Response,
+    responses={
+        200: {
+            "content": {RAW_TYPE: {}},
+            "description": "actions [B, act_dim] then q_values [B], little-endian float32; "
+            "headers X-Trfp-Shape (B,act_dim), X-Trfp-Model, X-Trfp-Steps, X-Trfp-Candidates, X-Trfp-Nfe",
+        },
+        404: {"model": ErrorBody},
+        401: {"model": ErrorBody},
+        415: {"model": ErrorBody},
+    },
+    openapi_extra={"requestBody": {"content": {RAW_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
+)
+async def act_raw(
+    request: Request,
+    model: str | None = Query(None, description="model name (default: the service's default model)"),
+    steps: int | None = Query(None, ge=1, description="K transport steps (default: the model's K)"),
+    candidates: int | None = Query(None, ge=1, description="N candidates (default 4)"),
+    deterministic: bool = Query(True, description="false: the full hybrid sampler"),
+    seed: int | None = Query(None, ge=0, le=2**63 - 1, description="row i of the batch uses seed + i"),
+) -> Response:
+    """``/act`` for high-rate clients: the body is raw little-endian float32 observations
+    ([B, obs_dim], row-major; ``X-Trfp-Shape: B,obs_dim`` optional), the options are query
+    parameters, and the reply is raw float32 too. Errors answer JSON, as on ``/act``."""
+    state = request.app.state
+    check_api_key(request, state.settings)
+    name, policy = find_model(state.registry, model)
+    steps, candidates = sampler_settings(policy, state.settings, steps, candidates)
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type != RAW_TYPE:
+        raise HTTPException(415, f"send the observations as {RAW_TYPE} (little-endian float32), got {content_type!r}")
+    obs = raw_observations(policy, state.settings, await request.body(), request.headers.get("x-trfp-shape"))
+    result = await act_and_record(state, policy, obs, steps, candidates, deterministic, seed)
+    payload = result.actions.astype("<f4", copy=False).tobytes() + result.q_values.astype("<f4", copy=False).tobytes()
+    headers = {
+        "x-trfp-shape": f"{obs.shape[0]},{policy.card.act_dim}",
+        "x-trfp-model": name,
+        "x-trfp-steps": str(steps),
+        "x-trfp-candidates": str(candidates),
+        "x-trfp-nfe": str(result.nfe),
+    }
+    return Response(payload, media_type=RAW_TYPE, headers=headers)
 
 
 app.include_router(build_router(require_api_key))

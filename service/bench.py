@@ -6,9 +6,10 @@ Starts, on 127.0.0.1, the real service (``uvicorn service.app:app``) and a bare 
 app whose one endpoint only parses and echoes a payload of the same shape
 (``uvicorn service.bench:echo_app``), and the service with batching off; drives all
 three with the same keep-alive httpx client, and reports p50/p99 latency and throughput
-at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4) and a batch of 256
-observations at (K=1, N=4), plus ONNX Runtime's own compute time for the same calls,
-measured in process.
+at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4), 8 observations at
+(K=4, N=4) (where batching merges calls) and a batch of 256 observations at (K=1, N=4),
+the K=1 and batch cases also in the raw float32 encoding (``/act/raw``, against the same
+JSON echo), plus ONNX Runtime's own compute time for the same calls, measured in process.
 """
 
 from __future__ import annotations
@@ -113,34 +114,42 @@ class Server:
         self.proc.wait(timeout=20)
 
 
-def sequential(url: str, body: dict, requests: int) -> dict:
+def encode(body: dict, raw: bool) -> tuple[str, dict, bytes, dict]:
+    """Path, query, body bytes and headers of one request: JSON on ``/act``, or float32
+    on ``/act/raw`` (options in the query)."""
+    if not raw:
+        return "/act", {}, json.dumps(body).encode(), {"content-type": "application/json"}
+    rows = np.asarray(body.get("observations") or [body["observation"]], np.float32)
+    params = {k: v for k, v in body.items() if k not in ("observation", "observations")}
+    return "/act/raw", params, rows.astype("<f4").tobytes(), {"content-type": "application/octet-stream"}
+
+
+def sequential(url: str, body: dict, requests: int, raw: bool = False) -> dict:
     """Concurrency 1: one keep-alive connection, one request after another."""
     import httpx
 
-    payload = json.dumps(body).encode()
-    headers = {"content-type": "application/json"}
+    path, params, payload, headers = encode(body, raw)
     latencies = []
-    with httpx.Client(base_url=url, timeout=30) as client:
+    with httpx.Client(base_url=url, timeout=30, params=params) as client:
         for _ in range(20):  # warm up
-            client.post("/act", content=payload, headers=headers).raise_for_status()
+            client.post(path, content=payload, headers=headers).raise_for_status()
         started = time.perf_counter()
         for _ in range(requests):
             t = time.perf_counter()
-            client.post("/act", content=payload, headers=headers).raise_for_status()
+            client.post(path, content=payload, headers=headers).raise_for_status()
             latencies.append(time.perf_counter() - t)
         wall = time.perf_counter() - started
     return _summary(latencies, wall)
 
 
-async def _concurrent(url: str, body: dict, clients: int, seconds: float) -> dict:
+async def _concurrent(url: str, body: dict, clients: int, seconds: float, raw: bool) -> dict:
     import httpx
 
-    payload = json.dumps(body).encode()
-    headers = {"content-type": "application/json"}
+    path, params, payload, headers = encode(body, raw)
     latencies: list[float] = []
     errors = 0
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, timeout=30, limits=limits) as client:
+    async with httpx.AsyncClient(base_url=url, timeout=30, limits=limits, params=params) as client:
         stop = time.perf_counter() + seconds
 
         async def worker():
@@ -148,7 +157,7 @@ async def _concurrent(url: str, body: dict, clients: int, seconds: float) -> dic
             while time.perf_counter() < stop:
                 t = time.perf_counter()
                 try:
-                    r = await client.post("/act", content=payload, headers=headers)
+                    r = await client.post(path, content=payload, headers=headers)
                     errors += r.status_code != 200
                 except httpx.HTTPError:
                     errors += 1
@@ -160,9 +169,9 @@ async def _concurrent(url: str, body: dict, clients: int, seconds: float) -> dic
     return _summary(latencies, wall) | {"errors": errors}
 
 
-def concurrent(url: str, body: dict, clients: int, seconds: float) -> dict:
+def concurrent(url: str, body: dict, clients: int, seconds: float, raw: bool = False) -> dict:
     """``clients`` keep-alive connections sending as fast as answers come, for ``seconds``."""
-    return asyncio.run(_concurrent(url, body, clients, seconds))
+    return asyncio.run(_concurrent(url, body, clients, seconds, raw))
 
 
 def _summary(latencies: list[float], wall: float) -> dict:
@@ -178,8 +187,10 @@ def _summary(latencies: list[float], wall: float) -> dict:
 def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) -> float:
     """ONNX Runtime's own time per call for the same request, in process."""
     from service.policy import OnnxPolicy
+    from service.settings import Settings
 
-    policy = OnnxPolicy(model_dir / model, threads=1)
+    defaults = Settings.model_fields
+    policy = OnnxPolicy(model_dir / model, defaults["ort_threads"].default, defaults["ort_wide_threads"].default)
     rows = body.get("observations") or [body["observation"]]
     obs = np.asarray(rows, np.float32)
     for _ in range(10):
@@ -212,15 +223,19 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     obs = rng.standard_normal(card.obs_dim).round(4).tolist()
     batch = rng.standard_normal((256, card.obs_dim)).round(4).tolist()
+    # name: (body, raw). Raw cases send float32 to /act/raw; the echo always parses JSON.
     cases = {
-        "act K=1 N=4": {"model": model, "observation": obs, "steps": 1, "candidates": 4},
-        "act K=4 N=4": {"model": model, "observation": obs, "steps": 4, "candidates": 4},
-        "batch 256 K=1 N=4": {"model": model, "observations": batch, "steps": 1, "candidates": 4},
+        "act K=1 N=4": ({"model": model, "observation": obs, "steps": 1, "candidates": 4}, False),
+        "act K=1 N=4 raw": ({"model": model, "observation": obs, "steps": 1, "candidates": 4}, True),
+        "act K=4 N=4": ({"model": model, "observation": obs, "steps": 4, "candidates": 4}, False),
+        "8 obs K=4 N=4": ({"model": model, "observations": batch[:8], "steps": 4, "candidates": 4}, False),
+        "batch 256 K=1 N=4": ({"model": model, "observations": batch, "steps": 1, "candidates": 4}, False),
+        "batch 256 K=1 N=4 raw": ({"model": model, "observations": batch, "steps": 1, "candidates": 4}, True),
     }
     env = {"TRFP_MODEL_DIR": str(args.model_dir), "TRFP_ACCESS_LOG": "false", "TRFP_ECHO_ACT_DIM": str(card.act_dim)}
     if args.load > 0:
         with Server("service.app:app", env) as service:
-            result = concurrent(service.url, cases["act K=1 N=4"], args.clients, args.load)
+            result = concurrent(service.url, cases["act K=1 N=4"][0], args.clients, args.load)
         result |= {"model": model, "clients": args.clients, "seconds": args.load}
         if args.json:
             print(json.dumps(result))
@@ -237,37 +252,43 @@ def main(argv: list[str] | None = None) -> int:
         Server("service.app:app", env | {"TRFP_BATCHING": "false"}) as unbatched,
         Server("service.bench:echo_app", env) as bare,
     ):
-        for name, body in cases.items():
+        for name, (body, raw) in cases.items():
             rows = len(body.get("observations") or [1])
-            case = {"ort_compute_ms": ort_compute_ms(args.model_dir, model, body)}
+            case = {"ort_compute_ms": ort_compute_ms(args.model_dir, model, body), "raw": raw}
             for label, server in (("service", service), ("no batching", unbatched), ("echo", bare)):
+                encoded = raw and label != "echo"
                 case[label] = {
-                    "c1": sequential(server.url, body, args.requests),
-                    "c16": concurrent(server.url, body, 16, args.seconds),
+                    "c1": sequential(server.url, body, args.requests, encoded),
+                    "c16": concurrent(server.url, body, 16, args.seconds, encoded),
                 }
             case["p50_ratio_c1"] = case["service"]["c1"]["p50_ms"] / case["echo"]["c1"]["p50_ms"]
             case["throughput_ratio_c16"] = (
                 case["service"]["c16"]["requests_per_s"] / case["echo"]["c16"]["requests_per_s"]
             )
+            case["batching_gain_c16"] = (
+                case["service"]["c16"]["requests_per_s"] / case["no batching"]["c16"]["requests_per_s"]
+            )
             case["actions_per_s_c1"] = case["service"]["c1"]["requests_per_s"] * rows
             case["echo_observations_per_s_c1"] = case["echo"]["c1"]["requests_per_s"] * rows
+            case["actions_ratio_c1"] = case["actions_per_s_c1"] / case["echo_observations_per_s_c1"]
             results["cases"][name] = case
     if args.json:
         print(json.dumps(results))
         return 0
     print(f"model {model} (obs_dim {card.obs_dim}), service vs bare FastAPI echo on 127.0.0.1")
-    head = f"{'case':20}{'':12}{'p50 ms':>9}{'p99 ms':>9}{'req/s':>9}{'c16 p50':>9}{'c16 req/s':>11}{'errors':>8}"
+    head = f"{'case':24}{'':12}{'p50 ms':>9}{'p99 ms':>9}{'req/s':>9}{'c16 p50':>9}{'c16 req/s':>11}{'errors':>8}"
     print(head)
     for name, case in results["cases"].items():
         for label in ("service", "no batching", "echo"):
             c1, c16 = case[label]["c1"], case[label]["c16"]
             print(
-                f"{name:20}{label:12}{c1['p50_ms']:9.2f}{c1['p99_ms']:9.2f}{c1['requests_per_s']:9.0f}"
+                f"{name:24}{label:12}{c1['p50_ms']:9.2f}{c1['p99_ms']:9.2f}{c1['requests_per_s']:9.0f}"
                 f"{c16['p50_ms']:9.2f}{c16['requests_per_s']:11.0f}{c16['errors']:8d}"
             )
         print(
-            f"{'':20}service/echo: p50 c1 {case['p50_ratio_c1']:.2f}x, "
-            f"throughput c16 {case['throughput_ratio_c16']:.2f}x; ORT compute {case['ort_compute_ms']:.3f} ms/call"
+            f"{'':24}service/echo: p50 c1 {case['p50_ratio_c1']:.2f}x, actions/s c1 {case['actions_ratio_c1']:.2f}x, "
+            f"throughput c16 {case['throughput_ratio_c16']:.2f}x; batching c16 {case['batching_gain_c16']:.2f}x; "
+            f"ORT compute {case['ort_compute_ms']:.3f} ms/call"
         )
     return 0
 

@@ -119,6 +119,23 @@ def test_remote_policy_predict_and_batch(server):
         RemotePolicy(server, model="MultiGoal-v0", env=gym.make("Hopper-v5"))
 
 
+def test_remote_policy_raw_encoding_matches_json(server):
+    obs = np.random.default_rng(0).standard_normal((4, 2))
+    with (
+        RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3) as as_json,
+        RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3, encoding="raw") as as_raw,
+    ):
+        np.testing.assert_allclose(as_raw.predict_batch(obs, seed=3), as_json.predict_batch(obs, seed=3), atol=1e-6)
+        np.testing.assert_allclose(as_raw.predict(obs[0], seed=3), as_json.predict(obs[0], seed=3), atol=1e-6)
+        assert as_raw.nfe == as_json.nfe == (2 + 1) * 3 and as_raw.served["steps"] == 2
+        with pytest.raises(RemotePolicyError, match="expects 2 numbers"):
+            as_raw.predict_batch(np.zeros((2, 3)))
+    with pytest.raises(RemotePolicyError, match="encoding must be"):
+        RemotePolicy(server, encoding="msgpack")
+    proc = eval_cli("--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--encoding", "raw", "--json")
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_vector_env_one_request_per_step(server):
     import training  # noqa: F401
 

@@ -176,6 +176,10 @@ def test_not_ready_without_models(tmp_path, monkeypatch):
 
     with TestClient(app) as c:
         assert c.get("/healthz").status_code == 200
+        raw = np.zeros(2, np.float32).tobytes()
+        assert c.post("/act/raw", content=raw, headers={"content-type": "application/octet-stream"}).status_code == 401
+        keyed = {"content-type": "application/octet-stream", "x-api-key": "s3cret"}
+        assert c.post("/act/raw", content=raw, headers=keyed).status_code == 200
         assert c.get("/readyz").status_code == 503
         r = post(c, observation=[0.0, 0.0])
         assert r.status_code == 404 and "loaded: none" in r.json()["error"]
@@ -356,6 +360,52 @@ def test_open_inference_protocol_v2(client):
     assert client.post("/v2/models/nope/infer", json=body).status_code == 404
 
 
+RAW = {"content-type": "application/octet-stream"}
+
+
+def test_raw_float32_encoding_gives_the_json_actions(client):
+    obs = np.array([[0.1, 0.2], [0.3, -0.4], [0.5, 0.6]], np.float32)
+    for deterministic in ("true", "false"):
+        params = {"steps": 2, "candidates": 3, "seed": 5, "deterministic": deterministic}
+        r = client.post("/act/raw", params=params, content=obs.astype("<f4").tobytes(), headers=RAW)
+        assert r.status_code == 200, r.text
+        assert r.headers["content-type"] == "application/octet-stream" and r.headers["x-trfp-shape"] == "3,2"
+        assert r.headers["x-trfp-model"] == MODEL and r.headers["x-trfp-steps"] == "2"
+        values = np.frombuffer(r.content, "<f4")
+        actions, q = values[:6].reshape(3, 2), values[6:]
+        same = post(
+            client, observations=obs.tolist(), steps=2, candidates=3, seed=5, deterministic=deterministic == "true"
+        )
+        np.testing.assert_allclose(actions, same.json()["actions"], atol=1e-6)
+        np.testing.assert_allclose(q, same.json()["q_values"], rtol=1e-5, atol=1e-5)
+        assert r.headers["x-trfp-nfe"] == str(same.json()["nfe"])
+    shaped = client.post("/act/raw", content=obs.tobytes(), headers=RAW | {"x-trfp-shape": "3,2"})
+    assert shaped.status_code == 200
+
+
+@pytest.mark.parametrize(
+    "content, headers, params, status, words",
+    [
+        (b"\0" * 10, RAW, {}, 422, "not a whole number of float32"),
+        (np.zeros(3, np.float32).tobytes(), RAW, {}, 422, "not whole observations of 2"),
+        (b"", RAW, {}, 422, "no observation"),
+        (np.zeros(4, np.float32).tobytes(), RAW | {"x-trfp-shape": "2,3"}, {}, 422, "expects 2 numbers"),
+        (np.zeros(4, np.float32).tobytes(), RAW | {"x-trfp-shape": "1,2"}, {}, 422, "holds 2 values, the body 4"),
+        (np.zeros(4, np.float32).tobytes(), RAW | {"x-trfp-shape": "two"}, {}, 422, "two integers"),
+        (np.array([np.nan, 0], np.float32).tobytes(), RAW, {}, 422, "finite"),
+        (np.zeros(2 * 65, np.float32).tobytes(), RAW, {}, 422, "at most 64 observations"),
+        (np.zeros(2, np.float32).tobytes(), {"content-type": "application/json"}, {}, 415, "application/octet-stream"),
+        (np.zeros(2, np.float32).tobytes(), RAW, {"steps": 0}, 422, "steps"),
+        (np.zeros(2, np.float32).tobytes(), RAW, {"steps": 99}, 422, "at most 32"),
+        (np.zeros(2, np.float32).tobytes(), RAW, {"model": "nope"}, 404, "unknown model"),
+    ],
+)
+def test_raw_encoding_bad_input_gets_a_clear_4xx(client, content, headers, params, status, words):
+    r = client.post("/act/raw", content=content, headers=headers, params=params)
+    assert r.status_code == status, r.text
+    assert words in r.json()["error"], r.json()
+
+
 def test_access_log_line_with_request_id_and_latency(client, caplog):
     with caplog.at_level(logging.INFO, logger="trfp.access"):
         r = client.post("/act", json={"observation": [0.0, 0.0]}, headers={"x-request-id": "abc-123"})
@@ -426,3 +476,36 @@ def test_concurrent_clients_each_get_their_own_actions(live_server):
         for body, reply in zip(bodies, replies):
             assert reply.status_code == 200
             assert reply.json()["action"] == http.post("/act", json=body).json()["action"]
+
+
+def test_service_bench_runs_every_case_without_errors(model_dir):
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.bench", "--model-dir", str(model_dir), "--requests", "5", "--seconds", "0.3"]
+        + ["--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert set(result["cases"]) == {
+        "act K=1 N=4",
+        "act K=1 N=4 raw",
+        "act K=4 N=4",
+        "8 obs K=4 N=4",
+        "batch 256 K=1 N=4",
+        "batch 256 K=1 N=4 raw",
+    }
+    for name, case in result["cases"].items():
+        for label in ("service", "no batching", "echo"):
+            assert case[label]["c1"]["requests"] == 5 and case[label]["c16"]["errors"] == 0, (name, label)
+        assert case["p50_ratio_c1"] > 0 and case["ort_compute_ms"] > 0
+    load = subprocess.run(
+        [sys.executable, "-m", "service.bench", "--model-dir", str(model_dir), "--load", "1", "--clients", "4"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert load.returncode == 0 and "0 errors" in load.stdout, load.stdout + load.stderr
