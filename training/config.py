@@ -131,7 +131,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         hint, help_text = hints[f.name], f.metadata["help"]
-        kwargs: dict = {"default": f.default, "help": f"{help_text} (default: {f.default})"}
+        shown = "" if f.default is None else f" (default: {f.default})"
+        kwargs: dict = {"default": f.default, "help": help_text + shown}
         if "choices" in f.metadata:
             kwargs["choices"] = f.metadata["choices"]
         if hint is bool:

@@ -249,7 +249,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m training.train",
         description="Train a Truncated Rectified Flow Policy (TRFP) on a Gymnasium env.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/ENV-sSEED)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
