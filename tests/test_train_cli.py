@@ -193,3 +193,18 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
     assert out.stat().st_size > 10_000
     again = run_module("training.baselines", *args, "--out", str(sac))
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_throughput_bench_and_update_profile_print_their_figures():
+    proc = run_module("training.bench", "--updates", "3", "--steps", "3", "--warmup", "1", "--threads", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    for algo in ("trfp", "sac"):
+        assert result[algo]["updates_per_s"] > 0 and result[algo]["env_steps_per_s"] > 0
+    assert result["trfp"]["update_flops"] == pytest.approx(2.2e9, rel=0.05)  # Hopper-v5 at the paper's sizes
+    assert result["env_step_ratio"] == pytest.approx(
+        result["trfp"]["env_steps_per_s"] / result["sac"]["env_steps_per_s"]
+    )
+    profile = run_module("training.profile_update", "--threads", "1", "--rows", "3")
+    assert profile.returncode == 0, profile.stderr
+    assert "aten::" in profile.stdout and "GFLOP/s on 2.20 GFLOP" in profile.stdout

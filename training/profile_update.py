@@ -1,0 +1,65 @@
+"""Where one TRFP update spends its time: torch profiler table of 20 updates.
+
+    python -m training.profile_update [--env Hopper-v5] [--threads 2] [--rows 25]
+
+Times 100 updates at the paper's sizes on a filled buffer (random transitions), then
+prints torch's profiler table (self CPU time by operator) for 20 more, with the share
+of matrix multiplies and the GFLOP/s they reach.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from training.agent import TRFPAgent
+from training.bench import fill, trfp_update_flops
+from training.buffer import ReplayBuffer
+from training.config import TrainConfig
+from training.envs import make_env
+
+MATMULS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Time updates, then profile them."""
+    p = argparse.ArgumentParser(prog="python -m training.profile_update", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--rows", type=int, default=25, help="rows of the profiler table")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    config = TrainConfig(env=args.env)
+    env = make_env(args.env, seed=0)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    torch.manual_seed(0)
+    agent = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
+    buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
+    fill(buffer, env, 2_000, seed=0)
+    for _ in range(20):
+        agent.update(buffer.sample(config.batch_size))
+    started = time.perf_counter()
+    for _ in range(100):
+        agent.update(buffer.sample(config.batch_size))
+    update_ms = (time.perf_counter() - started) / 100 * 1e3
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(20):
+            agent.update(buffer.sample(config.batch_size))
+    events = prof.key_averages()
+    total_us = sum(e.self_cpu_time_total for e in events)
+    matmul_us = sum(e.self_cpu_time_total for e in events if e.key in MATMULS)
+    print(events.table(sort_by="self_cpu_time_total", row_limit=args.rows))
+    flops = trfp_update_flops(config, obs_dim, act_dim)
+    print(
+        f"update {update_ms:.2f} ms ({1e3 / update_ms:.1f}/s); under the profiler, matmuls are "
+        f"{100 * matmul_us / total_us:.0f}% of self CPU time, {matmul_us / 20 / 1e3:.2f} ms per update, "
+        f"{flops / (matmul_us / 20 / 1e6) / 1e9:.0f} GFLOP/s on {flops / 1e9:.2f} GFLOP"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
