@@ -1,14 +1,14 @@
 """Dynamic batching: concurrent requests for the same model and sampler settings share
 one ONNX Runtime call.
 
-A request that finds no call in flight for its key runs at once (a lone request is
-never delayed); a small one (``inline_max_work`` actor evaluations or fewer) even runs
-on the event loop itself, which is cheaper than a worker thread's round trip. Requests
-that arrive while a call runs in a worker thread wait for it and then go together,
-up to ``max_rows`` observations per call; a request of ``max_rows`` or more runs at once,
-beside other calls. ``max_wait_us`` > 0 additionally holds the
-first request that long to gather more (Triton's ``max_queue_delay_microseconds``):
-more throughput under load, more latency for everyone.
+A request that finds no call in flight for its key runs at once, with no queue and no
+task (a lone request is never delayed); a small one (``inline_max_work`` actor
+evaluations or fewer) even runs on the event loop itself, cheaper than a worker thread's
+round trip. Requests that arrive while a call runs in a worker thread wait for it and
+then go together, up to ``max_rows`` observations per call; a request of ``max_rows``
+or more runs at once, beside other calls. ``max_wait_us`` > 0 instead holds every first
+request that long to gather more (Triton's ``max_queue_delay_microseconds``): more
+throughput under load, more latency for everyone.
 
 Each request draws its own noise before it is queued, so its actions are exactly those
 it would get alone (same seed, same actions).
@@ -36,10 +36,12 @@ def call_work(policy: OnnxPolicy, rows: int, steps: int, candidates: int, determ
     return rows * candidates * actor_evaluations(policy.plan(steps, deterministic))
 
 
-async def run_policy(policy: OnnxPolicy, obs, u0, eps, steps: int, deterministic: bool) -> Actions:
-    """``policy.act_with_noise``: inline when small, else in a worker thread (ONNX Runtime
-    releases the GIL, so the event loop keeps accepting requests meanwhile)."""
-    if call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic) <= INLINE_MAX_WORK:
+async def run_policy(
+    policy: OnnxPolicy, obs, u0, eps, steps: int, deterministic: bool, inline_max_work: int = INLINE_MAX_WORK
+) -> Actions:
+    """``policy.act_with_noise``: inline when small (returns without suspending), else in a
+    worker thread (ONNX Runtime releases the GIL: the event loop keeps accepting requests)."""
+    if call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic) <= inline_max_work:
         return policy.act_with_noise(obs, u0, eps, steps, deterministic)
     loop = asyncio.get_running_loop()
     return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
@@ -58,8 +60,7 @@ class Batcher:
 
     def __init__(self, max_rows: int, max_wait_us: int = 0, inline_max_work: int = INLINE_MAX_WORK):
         self.max_rows, self.max_wait_s = max_rows, max_wait_us / 1e6
-        # Holding requests to gather more (max_wait_us > 0) and computing inline exclude each other.
-        self.inline_max_work = inline_max_work if max_wait_us == 0 else -1
+        self.inline_max_work = inline_max_work
         self._queues: dict[tuple, deque[_Pending]] = defaultdict(deque)
         self._running: set[tuple] = set()
         self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
@@ -73,12 +74,19 @@ class Batcher:
             self.calls += 1
             return await run_policy(policy, obs, u0, eps, steps, deterministic)
         key = (id(policy), steps, candidates, deterministic)
-        if (
-            key not in self._running
-            and call_work(policy, obs.shape[0], steps, candidates, deterministic) <= self.inline_max_work
-        ):
-            self.calls += 1  # small and alone: compute now, on the event loop (no task, no thread)
-            return policy.act_with_noise(obs, u0, eps, steps, deterministic)
+        if key not in self._running and self.max_wait_s == 0:
+            # Alone: run at once, without a queue or a task; requests that come while it
+            # runs in a worker thread queue behind it and go together when it is done.
+            self.calls += 1
+            self._running.add(key)
+            try:
+                return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work)
+            finally:
+                if self._queues.get(key):
+                    asyncio.create_task(self._drain(key, policy, steps, deterministic))  # keeps the key running
+                else:
+                    self._running.discard(key)
+                    self._queues.pop(key, None)
         future = asyncio.get_running_loop().create_future()
         self._queues[key].append(_Pending(obs, u0, eps, future))
         if key not in self._running:
@@ -101,7 +109,7 @@ class Batcher:
                 eps = np.concatenate([p.eps for p in group], axis=1)
                 self.calls += 1
                 try:
-                    result = await run_policy(policy, obs, u0, eps, steps, deterministic)
+                    result = await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work)
                 except Exception as exc:  # hand the failure to every waiting request
                     for p in group:
                         if not p.future.done():
