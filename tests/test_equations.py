@@ -109,6 +109,12 @@ def test_mish_matches_torch_and_its_gradient_is_right():
     x = torch.linspace(-30, 30, 2001, dtype=torch.float64, requires_grad=True)
     torch.testing.assert_close(mish(x), F.mish(x))
     assert torch.autograd.gradcheck(mish, (torch.randn(20, dtype=torch.float64, requires_grad=True),))
+    # The no-grad path (one exp, in place) over the whole float32 range, input untouched.
+    x = torch.cat([torch.linspace(-100, 100, 4001), torch.tensor([-1e4, 19.99, 20.01, 1e4, 3e38])])
+    before = x.clone()
+    with torch.no_grad():
+        torch.testing.assert_close(mish(x), F.mish(x))
+    assert torch.equal(x, before)
 
 
 def test_twin_critic_equals_two_separate_networks():
