@@ -154,6 +154,28 @@ def test_plot_draws_learning_curves(tiny_run, tmp_path):
     assert bad.returncode == 2 and "has no metrics.csv" in bad.stderr
 
 
+def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
+    import csv
+
+    rows = read_metrics(tiny_run)
+    finals = []
+    for seed, shift in ((0, 0.0), (1, 10.0)):
+        run = tmp_path / f"run-s{seed}"
+        run.mkdir()
+        config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
+        (run / "config.json").write_text(json.dumps(config))
+        shifted = [dict(r, standard_return_mean=str(float(r["standard_return_mean"]) + shift)) for r in rows]
+        with open(run / "metrics.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(shifted)
+        finals.append(float(shifted[-1]["standard_return_mean"]))
+    proc = run_module("training.plot", str(tmp_path / "run-s0"), str(tmp_path / "run-s1"), "--table", check=True)
+    row = next(line for line in proc.stdout.splitlines() if "TRFP" in line)
+    assert f"| 2 | {int(rows[-1]['step']):,} | {np.mean(finals):.1f} +- {np.std(finals):.1f} |" in row
+    assert run_module("training.plot", str(tiny_run)).returncode == 2  # neither --out nor --table
+
+
 MUJOCO_TASKS = [
     "Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "InvertedDoublePendulum-v5",
     "InvertedPendulum-v5", "Pusher-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5",

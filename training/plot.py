@@ -1,9 +1,11 @@
 """Learning curves of one or more runs, standard and one-step, mean and std over seeds.
 
-    python -m training.plot RUN [RUN ...] --out FIG.png
+    python -m training.plot RUN [RUN ...] --out FIG.png [--table]
 
 A RUN is a run folder or a ``metrics.csv``. Runs that differ only in their seed are
-grouped into one curve (mean, shaded one std).
+grouped into one curve (mean, shaded one std). ``--table`` prints, as markdown, the last
+common evaluation of each group: mean and std over seeds of the seeds' mean returns, and
+each seed's value.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
         rows = read_metrics(folder)
         if not rows:
             raise ValueError(f"{folder} has no {METRICS_FILE}")
-        curve = {"step": np.array([int(r["step"]) for r in rows])}
+        curve = {"step": np.array([int(r["step"]) for r in rows]), "baseline": "return_mean" in rows[0]}
         for protocol in PROTOCOLS:
             # A baseline run (training.baselines) has one protocol: drawn in both panels.
             column = f"{protocol}_return_mean" if f"{protocol}_return_mean" in rows[0] else "return_mean"
@@ -83,19 +85,45 @@ def plot(runs: list[Path], out: Path, title: str | None = None) -> None:
     plt.close(fig)
 
 
+def summary_table(runs: list[Path]) -> str:
+    """Markdown table of each group's last common evaluation, over its seeds."""
+    lines = [
+        "| runs | seeds | env steps | standard (K=4, N=4) | one-step (K=1, N=4) | per seed (standard / one-step) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, curves in load_curves(runs).items():
+        n = min(len(c["step"]) for c in curves)
+        # A baseline (SAC, mean action) has one protocol: shown in the standard column.
+        protocols = PROTOCOLS[:1] if curves[0]["baseline"] else PROTOCOLS
+        finals = {p: np.array([c[p][n - 1] for c in curves]) for p in protocols}
+        cells = [f"{finals[p].mean():.1f} +- {finals[p].std():.1f}" if p in finals else "-" for p in PROTOCOLS]
+        per_seed = ", ".join(" / ".join(f"{finals[p][i]:.1f}" for p in protocols) for i in range(len(curves)))
+        lines.append(
+            f"| {label} | {len(curves)} | {int(curves[0]['step'][n - 1]):,} | {' | '.join(cells)} | {per_seed} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = argparse.ArgumentParser(prog="python -m training.plot", description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders or metrics.csv files")
-    parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    parser.add_argument("--out", type=Path, default=None, help="PNG file to write")
     parser.add_argument("--title", default=None, help="title prefix")
+    parser.add_argument("--table", action="store_true", help="print the markdown summary of the last evaluation")
     args = parser.parse_args(argv)
+    if args.out is None and not args.table:
+        print("error: give --out FIG.png, --table, or both", file=sys.stderr)
+        return 2
     try:
-        plot(args.runs, args.out, args.title)
+        if args.table:
+            print(summary_table(args.runs))
+        if args.out is not None:
+            plot(args.runs, args.out, args.title)
+            print(f"wrote {args.out}")
     except (ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {args.out}")
     return 0
 
 
