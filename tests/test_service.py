@@ -176,10 +176,6 @@ def test_not_ready_without_models(tmp_path, monkeypatch):
 
     with TestClient(app) as c:
         assert c.get("/healthz").status_code == 200
-        raw = np.zeros(2, np.float32).tobytes()
-        assert c.post("/act/raw", content=raw, headers={"content-type": "application/octet-stream"}).status_code == 401
-        keyed = {"content-type": "application/octet-stream", "x-api-key": "s3cret"}
-        assert c.post("/act/raw", content=raw, headers=keyed).status_code == 200
         assert c.get("/readyz").status_code == 503
         r = post(c, observation=[0.0, 0.0])
         assert r.status_code == 404 and "loaded: none" in r.json()["error"]
@@ -198,6 +194,10 @@ def test_api_key(model_dir, monkeypatch):
         bearer = {"authorization": "Bearer s3cret"}
         assert c.post("/act", json={"observation": [0, 0]}, headers=bearer).status_code == 200
         assert c.get("/healthz").status_code == 200
+        raw = np.zeros(2, np.float32).tobytes()
+        assert c.post("/act/raw", content=raw, headers={"content-type": "application/octet-stream"}).status_code == 401
+        keyed = {"content-type": "application/octet-stream", "x-api-key": "s3cret"}
+        assert c.post("/act/raw", content=raw, headers=keyed).status_code == 200
 
 
 def test_service_imports_and_serves_without_torch(model_dir):
