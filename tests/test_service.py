@@ -450,6 +450,28 @@ def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_m
         np.testing.assert_allclose(merged.actions, policy.act(obs, 2, 3, deterministic, seed).actions, atol=1e-6)
 
 
+def test_batcher_max_wait_gathers_small_requests_into_one_call(tiny_model):
+    import asyncio
+
+    from service.batching import Batcher
+    from service.policy import OnnxPolicy
+
+    policy = OnnxPolicy(tiny_model)
+    obs = [np.full((1, 2), 0.1 * i, np.float32) for i in range(5)]
+
+    async def run(batcher):
+        return await asyncio.gather(*(batcher.act(policy, o, 1, 4, True, i) for i, o in enumerate(obs)))
+
+    waiting = Batcher(max_rows=16, max_wait_us=20_000)
+    results = asyncio.run(run(waiting))
+    assert waiting.calls == 1  # held 20 ms, then one call for all five (small ones would run inline alone)
+    for i, (o, result) in enumerate(zip(obs, results)):
+        np.testing.assert_allclose(result.actions, policy.act(o, 1, 4, True, i).actions, atol=1e-6)
+    inline = Batcher(max_rows=16)  # no wait: each small request runs alone, on the event loop
+    asyncio.run(run(inline))
+    assert inline.calls == 5
+
+
 def test_wide_sessions_serve_large_calls_with_the_same_actions(tiny_model):
     from service.policy import WIDE_MIN_WORK, OnnxPolicy
 
