@@ -72,7 +72,7 @@ class Batcher:
         u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
         if obs.shape[0] >= self.max_rows:  # nothing to merge with: run now, beside other calls
             self.calls += 1
-            return await run_policy(policy, obs, u0, eps, steps, deterministic)
+            return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work)
         key = (id(policy), steps, candidates, deterministic)
         if key not in self._running and self.max_wait_s == 0:
             # Alone: run at once, without a queue or a task; requests that come while it
