@@ -175,3 +175,11 @@ def test_offline_evaluation_grid(tiny_model):
     assert [(r["steps"], r["candidates"], r["nfe"]) for r in rows] == [(1, 1, 1), (4, 1, 7)]
     bad = run_module("training.evaluate", str(tiny_model.parent / "missing"))
     assert bad.returncode == 2 and "cannot read model.json" in bad.stderr
+    for args, message in [
+        (["--steps", "1", "0"], "--steps must be at least 1"),
+        (["--candidates", "0"], "--candidates must be at least 1"),
+        (["--episodes", "0"], "--episodes must be at least 1"),
+        (["--seed", "-1"], "--seed must be 0 or more"),
+    ]:
+        bad = run_module("training.evaluate", str(tiny_model), *args)
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

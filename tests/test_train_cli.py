@@ -215,6 +215,14 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
     assert out.stat().st_size > 10_000
     again = run_module("training.baselines", *args, "--out", str(sac))
     assert again.returncode == 2 and "already exists" in again.stderr
+    for flag, value, message in [
+        ("--steps", "0", "--steps must be at least 1"),
+        ("--eval-every", "0", "--eval-every must be at least 1"),
+        ("--hidden-sizes", "0", "--hidden-sizes must be positive widths"),
+    ]:
+        bad = run_module("training.baselines", *args, flag, value, "--out", str(tmp_path / "bad"))
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+        assert not (tmp_path / "bad").exists()
 
 
 def test_throughput_bench_and_update_profile_print_their_figures():

@@ -124,7 +124,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="auto")
     p.add_argument("--threads", type=int, default=0)
     args = p.parse_args(argv)
+    checks = [
+        (args.steps >= 1, "--steps must be at least 1"),
+        (args.seed >= 0, "--seed must be 0 or more"),
+        (min(args.hidden_sizes) >= 1, "--hidden-sizes must be positive widths"),
+        (args.batch_size >= 1, "--batch-size must be at least 1"),
+        (args.learning_starts >= 0, "--learning-starts must be 0 or more"),
+        (args.eval_every >= 1, "--eval-every must be at least 1"),
+        (args.eval_episodes >= 1, "--eval-episodes must be at least 1"),
+        (args.threads >= 0, "--threads must be 0 or more"),
+    ]
     try:
+        for ok, message in checks:
+            if not ok:
+                raise UsageError(message)
         result = train_sac(args, "python -m training.baselines " + shlex.join(argv))
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)

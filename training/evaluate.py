@@ -49,13 +49,22 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; a bad folder or env prints one line and exits 2."""
     p = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("model", type=Path, help="a model folder (model.json + ONNX files)")
-    p.add_argument("--steps", type=int, nargs="+", default=[4, 1])
-    p.add_argument("--candidates", type=int, nargs="+", default=[4, 1])
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--steps", type=int, nargs="+", default=[4, 1], help="K values to evaluate (tail dropped)")
+    p.add_argument("--candidates", type=int, nargs="+", default=[4, 1], help="N values (Q-guided selection)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per (K, N)")
+    p.add_argument("--seed", type=int, default=0, help="training seed whose evaluation seeds to use")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
     args = p.parse_args(argv)
+    checks = [
+        (min(args.steps) >= 1, "--steps must be at least 1"),
+        (min(args.candidates) >= 1, "--candidates must be at least 1"),
+        (args.episodes >= 1, "--episodes must be at least 1"),
+        (args.seed >= 0, "--seed must be 0 or more"),
+    ]
     try:
+        for ok, message in checks:
+            if not ok:
+                raise UsageError(message)
         rows = evaluate_grid(args.model, args.steps, args.candidates, args.episodes, args.seed)
     except (ModelFolderError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
