@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--url", default=os.environ.get("TRFP_URL", "http://127.0.0.1:8000"), help="service URL")
     p.add_argument("--model", default=None, help="model name (default: the env id)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to run")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode and the noise (same seed, same run)")
     p.add_argument("--steps", type=int, default=None, help="K transport steps (default: the model's)")
     p.add_argument("--candidates", type=int, default=None, help="N candidates (default: the service's)")
     p.add_argument("--stochastic", action="store_true", help="sample the full hybrid sampler (tail on)")

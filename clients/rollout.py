@@ -27,13 +27,19 @@ def run_episodes(
     seed: int = 0,
     on_episode: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
-    """``episodes`` episodes on one env, seeded ``seed, seed + 1, ...``; one ``/act`` per step."""
+    """``episodes`` episodes on one env, seeded ``seed, seed + 1, ...``; one ``/act`` per step.
+
+    Each ``/act`` carries a seed drawn from ``seed`` too, so the candidates' noise (and the
+    tail's, when stochastic) repeats and the same ``seed`` gives the same episodes.
+    """
     results = []
+    noise_seeds = np.random.default_rng(seed)
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         result, done = EpisodeResult(0.0, 0), False
         while not done:
-            obs, reward, terminated, truncated, info = env.step(policy.predict(obs))
+            action = policy.predict(obs, seed=int(noise_seeds.integers(2**31)))
+            obs, reward, terminated, truncated, info = env.step(action)
             result.ret += float(reward)
             result.length += 1
             result.goal = int(info.get("goal", result.goal))
@@ -72,8 +78,10 @@ def run_vector_episodes(
     returns, lengths = np.zeros(n), np.zeros(n, dtype=int)
     results: list[EpisodeResult] = []
     obs, _ = envs.reset(seed=seed)
+    noise_seeds = np.random.default_rng(seed)  # as in run_episodes: the same seed, the same episodes
     while (done_count < quota).any():
-        obs, reward, terminated, truncated, info = envs.step(policy.predict_batch(obs))
+        actions = policy.predict_batch(obs, seed=int(noise_seeds.integers(2**31)))
+        obs, reward, terminated, truncated, info = envs.step(actions)
         returns += reward
         lengths += 1
         for i in np.flatnonzero(terminated | truncated):
