@@ -11,7 +11,7 @@ services:
     image: localhost/trfp-service:latest
     environment:
       TRFP_MODEL_DIR: /models
-      TRFP_DEFAULT_MODEL: ${TRFP_DEFAULT_MODEL:-InvertedPendulum-v5}
+      TRFP_DEFAULT_MODEL: ${TRFP_DEFAULT_MODEL:-Walker2d-v5}
       TRFP_ORT_THREADS: ${TRFP_ORT_THREADS:-1}
       # One thread per replica: the replicas already share the cores.
       TRFP_ORT_WIDE_THREADS: ${TRFP_ORT_WIDE_THREADS:-1}

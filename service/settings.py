@@ -18,7 +18,7 @@ class Settings(BaseSettings):
 
     model_dir: Path = Field(SHIPPED_MODELS, description="folder of model folders to serve")
     default_model: str = Field(
-        "InvertedPendulum-v5", description="model used when a request names none (else the first loaded)"
+        "Walker2d-v5", description="model used when a request names none (else the first loaded)"
     )
     ort_threads: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per session")
     ort_wide_threads: int = Field(

@@ -20,15 +20,19 @@ from tests.conftest import REPO, free_port, serve
 
 SHIPPED = REPO / "models"
 EVAL = [sys.executable, str(REPO / "clients" / "eval.py")]
+# Seed 0, one-step protocol: the shipped Walker2d-v5 walks the whole 1000 steps here (4455);
+# a fall or a random policy stays far below.
+WALKER_MIN_RETURN = 1000.0
 
 
 @pytest.fixture(scope="module")
 def server(tiny_model, tmp_path_factory):
-    """Serves the tiny MultiGoal-v0 model and, when shipped, InvertedPendulum-v5."""
+    """Serves the tiny MultiGoal-v0 model and, when shipped, InvertedPendulum-v5 and Walker2d-v5."""
     models = tmp_path_factory.mktemp("served")
     shutil.copytree(tiny_model, models / tiny_model.name)
-    if (SHIPPED / "InvertedPendulum-v5").is_dir():
-        shutil.copytree(SHIPPED / "InvertedPendulum-v5", models / "InvertedPendulum-v5")
+    for name in ("InvertedPendulum-v5", "Walker2d-v5"):
+        if (SHIPPED / name).is_dir():
+            shutil.copytree(SHIPPED / name, models / name)
     with serve(models) as url:
         yield url
 
@@ -48,6 +52,15 @@ def test_eval_cli_multigoal_reports_returns_latency_and_goals(server):
     assert summary["act_requests"] == sum(summary["lengths"])
 
 
+@pytest.mark.parametrize("extra", [[], ["--num-envs", "2"], ["--stochastic"]])
+def test_eval_cli_same_seed_same_episodes(server, extra):
+    args = ["--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--steps", "1", "--json", *extra]
+    first, again, other = (eval_cli(*args, "--seed", seed) for seed in ("3", "3", "4"))
+    assert first.returncode == again.returncode == other.returncode == 0, first.stderr
+    returns = [json.loads(p.stdout)["returns"] for p in (first, again, other)]
+    assert returns[0] == returns[1] and returns[0] != returns[2]
+
+
 def test_eval_cli_human_output_with_options(server):
     args = ["--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--steps", "1", "--candidates", "2"]
     proc = eval_cli(*args, "--stochastic", "--num-envs", "2")
@@ -61,6 +74,16 @@ def test_eval_cli_shipped_mujoco_model(server):
     proc = eval_cli("--env", "InvertedPendulum-v5", "--url", server, "--episodes", "2", "--steps", "1", "--json")
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["return_mean"] == pytest.approx(1000.0)
+
+
+@pytest.mark.skipif(not (SHIPPED / "Walker2d-v5").is_dir(), reason="no shipped Walker2d-v5")
+def test_eval_cli_shipped_default_walker2d_walks(server):
+    # The README's command with the shipped default model: one-step protocol, one seeded episode.
+    proc = eval_cli("--env", "Walker2d-v5", "--url", server, "--episodes", "1", "--steps", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["nfe"] == 4 and summary["model"] == "Walker2d-v5"
+    assert summary["return_mean"] > WALKER_MIN_RETURN
 
 
 class NotOurs(BaseHTTPRequestHandler):

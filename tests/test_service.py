@@ -531,3 +531,23 @@ def test_service_bench_runs_every_case_without_errors(model_dir):
         timeout=120,
     )
     assert load.returncode == 0 and "0 errors" in load.stdout, load.stdout + load.stderr
+
+
+def test_shipped_default_model_is_served_with_no_configuration(monkeypatch):
+    """`make serve` sets nothing: the default named in settings and compose must be shipped and served."""
+    from model_format import load_card
+    from service.settings import SHIPPED_MODELS, Settings
+
+    for name in ("TRFP_MODEL_DIR", "TRFP_DEFAULT_MODEL"):
+        monkeypatch.delenv(name, raising=False)
+    default = Settings().default_model
+    card = load_card(SHIPPED_MODELS / default)
+    compose = (REPO / "docker" / "compose.yaml").read_text()
+    assert f"TRFP_DEFAULT_MODEL: ${{TRFP_DEFAULT_MODEL:-{default}}}" in compose
+    from service.app import app
+
+    with TestClient(app) as c:
+        assert c.get("/models").json()["default"] == default
+        r = c.post("/act", json={"observation": [0.0] * card.obs_dim, "steps": 1, "seed": 0})
+        assert r.status_code == 200, r.text
+        assert r.json()["model"] == default and len(r.json()["action"]) == card.act_dim
