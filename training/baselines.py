@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from training.checkpoint import MetricsCSV
+from training.config import check_flags
 from training.envs import UsageError, make_env, run_episodes
 from training.train import EVAL_SEED_OFFSET
 
@@ -135,9 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         (args.threads >= 0, "--threads must be 0 or more"),
     ]
     try:
-        for ok, message in checks:
-            if not ok:
-                raise UsageError(message)
+        check_flags(checks, UsageError)
         result = train_sac(args, "python -m training.baselines " + shlex.join(argv))
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -16,6 +16,13 @@ def _opt(default, help: str, **kw):  # noqa: A002 - mirrors argparse's name
     return field(default=default, metadata={"help": help, **kw})
 
 
+def check_flags(checks: list[tuple[bool, str]], error: type[Exception] = ValueError) -> None:
+    """Raise ``error`` with the message of the first ``(ok, message)`` check that failed."""
+    for ok, message in checks:
+        if not ok:
+            raise error(message)
+
+
 @dataclass
 class TrainConfig:
     """Everything that defines a run. Saved as ``config.json`` in the run folder."""
@@ -81,9 +88,7 @@ class TrainConfig:
             (self.checkpoint_every >= 1, "--checkpoint-every must be at least 1"),
             (self.threads >= 0, "--threads must be 0 or more"),
         ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+        check_flags(checks)
 
     def to_dict(self) -> dict:
         """JSON-ready dict (tuples become lists)."""

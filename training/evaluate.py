@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from model_format import ModelFolderError
+from training.config import check_flags
 from training.envs import UsageError, make_env, run_episodes
 from training.train import EVAL_SEED_OFFSET
 
@@ -62,9 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         (args.seed >= 0, "--seed must be 0 or more"),
     ]
     try:
-        for ok, message in checks:
-            if not ok:
-                raise UsageError(message)
+        check_flags(checks, UsageError)
         rows = evaluate_grid(args.model, args.steps, args.candidates, args.episodes, args.seed)
     except (ModelFolderError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
