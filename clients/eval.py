@@ -165,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.episodes < 1 or args.num_envs < 1:
             raise EvalError("--episodes and --num-envs must be at least 1")
+        if args.seed < 0:
+            raise EvalError("--seed must be 0 or more (it seeds the envs and the candidates' noise)")
         if args.record_video is not None:
             if args.num_envs > 1:
                 raise EvalError("--record-video works with --num-envs 1")

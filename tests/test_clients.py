@@ -108,6 +108,7 @@ def test_eval_cli_errors_are_one_line_and_exit_2(server, model_dir):
         (["--env", "MultiGoal-v0", "--url", server, "--model", "nope"], "unknown model 'nope'"),
         (["--env", "NoSuchEnv-v0", "--url", server], "unknown or unusable env id 'NoSuchEnv-v0'"),
         (["--env", "Hopper-v5", "--url", server, "--model", "MultiGoal-v0"], "takes 2 observation values"),
+        (["--env", "MultiGoal-v0", "--url", server, "--seed", "-1"], "--seed must be 0 or more"),
     ]
     try:
         for args, words in cases:
