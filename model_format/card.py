@@ -6,7 +6,10 @@ A model folder holds:
 - ``actor.onnx``: one evaluation of the flow actor, ``(obs, u, t) -> (velocity, sigma)``;
 - ``critic.onnx``: the twin critics, ``(obs, action) -> (q1, q2)``;
 - ``policy.onnx``: the whole deterministic sampler plus Q-guided selection in one graph,
-  ``(obs, noise, steps) -> (action, q_value)``.
+  ``(obs, noise, steps) -> (action, q_value)``;
+- ``prefix_actor.onnx``, only when ``sampler.prefix_network == "separate"``: the ODE prefix
+  field v_ode, ``(obs, u, t) -> velocity``, used on prefix steps (``Step.prefix``) while
+  ``actor.onnx`` (v_sde) serves the tail steps. With ``"shared"`` one network is both.
 
 This module depends on pydantic and the standard library only, so the trainer (which
 writes folders), the service (which reads them) and tests all share one definition.
@@ -30,7 +33,10 @@ CARD_FILE = "model.json"
 ACTOR_FILE = "actor.onnx"
 CRITIC_FILE = "critic.onnx"
 POLICY_FILE = "policy.onnx"
+PREFIX_ACTOR_FILE = "prefix_actor.onnx"
 ONNX_FILES = (ACTOR_FILE, CRITIC_FILE, POLICY_FILE)
+# Float slack of the step rule's comparisons of grid times with (K-L)/K.
+TIME_TOLERANCE = 1e-6
 
 
 class ModelFolderError(Exception):
@@ -70,11 +76,22 @@ class SamplerSpec(_Strict):
     solver: Literal["heun", "euler"] = Field(description="prefix ODE solver")
     default_candidates: int = Field(ge=1, description="N for Q-guided selection")
     selection: Literal["min_q"] = Field("min_q", description="candidates are scored by min(q1, q2); the best is kept")
+    prefix_network: Literal["shared", "separate"] = Field(
+        "shared",
+        description="'shared': one network is v_ode and v_sde; 'separate': prefix steps use prefix_actor.onnx (v_ode)",
+    )
+
+    @property
+    def prefix_end(self) -> float:
+        """(K-L)/K, the end of the deterministic ODE prefix on [0, 1]."""
+        return (self.steps - self.tail) / self.steps
 
     @model_validator(mode="after")
     def _tail_fits(self) -> SamplerSpec:
         if self.tail > self.steps:
             raise ValueError(f"tail L={self.tail} exceeds steps K={self.steps}")
+        if self.prefix_network == "separate" and self.tail == 0:
+            raise ValueError("prefix_network 'separate' needs a stochastic tail (tail >= 1)")
         return self
 
 
@@ -127,6 +144,12 @@ class ModelCard(_Strict):
             raise ValueError("action.low must be below action.high in every dimension")
         return self
 
+    @property
+    def onnx_files(self) -> tuple[str, ...]:
+        """The ONNX files this folder must hold."""
+        separate = self.sampler.prefix_network == "separate"
+        return (*ONNX_FILES, PREFIX_ACTOR_FILE) if separate else ONNX_FILES
+
 
 def sha256_file(path: Path) -> str:
     """Hex sha256 digest of a file."""
@@ -167,7 +190,7 @@ def load_card(folder: Path | str) -> ModelCard:
     """Read the card and check that every ONNX file exists and matches its sha256."""
     folder = Path(folder)
     card = read_card(folder)
-    for name in ONNX_FILES:
+    for name in card.onnx_files:
         expected = card.files.get(name)
         if expected is None:
             raise ModelFolderError(f"{folder}: {CARD_FILE} lists no sha256 for {name}")
@@ -187,7 +210,7 @@ def write_model_folder(dest: Path | str, card: ModelCard, onnx_bytes: dict[str, 
     reader never sees a half-written folder.
     """
     dest = Path(dest)
-    missing = set(ONNX_FILES) - set(onnx_bytes)
+    missing = set(card.onnx_files) - set(onnx_bytes)
     if missing:
         raise ValueError(f"missing ONNX files: {sorted(missing)}")
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -221,6 +244,7 @@ class Step:
     t1: float
     second_order: bool  # Heun (2 evaluations) instead of Euler (1)
     noisy: bool  # add sigma * eps (stochastic tail, Eq. hybrid_transition)
+    prefix: bool = True  # starts inside the ODE prefix: the field is v_ode (else v_sde)
 
 
 def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list[Step]:
@@ -233,18 +257,23 @@ def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list
       field; a step ending later is an Euler step, so the field is never evaluated at
       times nothing trained (e.g. one-step sampling is one Euler step from t=0, dt=1);
     - ``stochastic``: the last ``min(L, n_steps)`` steps add ``sigma * eps`` (the
-      training sampler when ``n_steps == K``); otherwise the tail is dropped (Sec. 4.5).
+      training sampler when ``n_steps == K``); otherwise the tail is dropped (Sec. 4.5);
+    - a step that starts inside the prefix (``t0 < (K-L)/K``) is a prefix step: with a
+      separate prefix network it is integrated by v_ode, Heun's corrector at ``(K-L)/K``
+      included; later steps and noisy steps use v_sde (one-step sampling, tail dropped,
+      is a prefix step).
     """
     if n_steps < 1:
         raise ValueError("n_steps must be at least 1")
-    k, tail = sampler.steps, sampler.tail
-    prefix_end = (k - tail) / k
-    n_noisy = min(tail, n_steps) if stochastic else 0
+    prefix_end = sampler.prefix_end
+    n_noisy = min(sampler.tail, n_steps) if stochastic else 0
     plan = []
     for i in range(n_steps):
         t0, t1 = i / n_steps, (i + 1) / n_steps
-        heun = sampler.solver == "heun" and t1 <= prefix_end + 1e-6
-        plan.append(Step(t0, t1, heun, noisy=i >= n_steps - n_noisy))
+        heun = sampler.solver == "heun" and t1 <= prefix_end + TIME_TOLERANCE
+        noisy = i >= n_steps - n_noisy
+        # A noisy step needs sigma, which only v_sde has.
+        plan.append(Step(t0, t1, heun, noisy=noisy, prefix=t0 < prefix_end - TIME_TOLERANCE and not noisy))
     return plan
 
 

@@ -18,7 +18,9 @@ import onnxruntime as ort
 from model_format import (
     ACTOR_FILE,
     CRITIC_FILE,
+    ONNX_FILES,
     POLICY_FILE,
+    PREFIX_ACTOR_FILE,
     ModelCard,
     Step,
     actor_evaluations,
@@ -44,6 +46,9 @@ def session_options(threads: int) -> ort.SessionOptions:
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # Trained critics underflow into subnormals (see training.numerics); flushing them
+    # measured 8.4 -> 6.9 ms per 256-observation call of the shipped Walker2d-v5 policy.
+    options.add_session_config_entry("session.set_denormal_as_zero", "1")
     options.log_severity_level = 3
     return options
 
@@ -95,17 +100,14 @@ class Sessions:
     actor: ort.InferenceSession
     critic: ort.InferenceSession
     policy: ort.InferenceSession
+    prefix_actor: ort.InferenceSession | None = None  # v_ode of a separate prefix network
 
     @classmethod
-    def load(cls, folder: Path, threads: int) -> Sessions:
-        """The three graphs, each with ``threads`` intra-op threads."""
+    def load(cls, folder: Path, threads: int, separate_prefix: bool = False) -> Sessions:
+        """The graphs of a folder, each with ``threads`` intra-op threads."""
         options, providers = session_options(threads), ["CPUExecutionProvider"]
-        return cls(
-            *(
-                ort.InferenceSession(str(folder / f), options, providers=providers)
-                for f in (ACTOR_FILE, CRITIC_FILE, POLICY_FILE)
-            )
-        )
+        files = (ACTOR_FILE, CRITIC_FILE, POLICY_FILE, PREFIX_ACTOR_FILE) if separate_prefix else ONNX_FILES
+        return cls(*(ort.InferenceSession(str(folder / f), options, providers=providers) for f in files))
 
 
 class OnnxPolicy:
@@ -119,8 +121,10 @@ class OnnxPolicy:
         self.folder = Path(folder)
         self.fingerprint = card_fingerprint(self.folder)
         self.card: ModelCard = load_card(self.folder)  # checks every file's sha256
-        self.narrow = Sessions.load(self.folder, threads)
-        self.wide = Sessions.load(self.folder, wide_threads) if wide_threads and wide_threads > threads else self.narrow
+        separate = self.card.sampler.prefix_network == "separate"
+        self.narrow = Sessions.load(self.folder, threads, separate)
+        wide = wide_threads and wide_threads > threads
+        self.wide = Sessions.load(self.folder, wide_threads, separate) if wide else self.narrow
         self.actor, self.critic, self.policy = self.narrow.actor, self.narrow.critic, self.narrow.policy
         low = np.asarray(self.card.action.low, np.float32)
         high = np.asarray(self.card.action.high, np.float32)
@@ -164,11 +168,21 @@ class OnnxPolicy:
         return Actions(actions, q, nfe)
 
     def velocity_sigma(
-        self, obs: np.ndarray, u: np.ndarray, t: float, sessions: Sessions | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """One evaluation of ``actor.onnx`` at time ``t`` for every row."""
+        self, obs: np.ndarray, u: np.ndarray, t: float, sessions: Sessions | None = None, prefix: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One evaluation of the field at time ``t`` for every row.
+
+        ``prefix``: the evaluation belongs to a prefix step, which a separate prefix
+        network (``prefix_actor.onnx``, velocity only: sigma is None) integrates;
+        otherwise ``actor.onnx``.
+        """
+        sessions = sessions or self.narrow
         t_col = np.full((u.shape[0], 1), t, np.float32)
-        velocity, sigma = (sessions or self.narrow).actor.run(None, {"obs": obs, "u": u, "t": t_col})
+        feed = {"obs": obs, "u": u, "t": t_col}
+        if prefix and sessions.prefix_actor is not None:
+            (velocity,) = sessions.prefix_actor.run(None, feed)
+            return velocity, None
+        velocity, sigma = sessions.actor.run(None, feed)
         return velocity, sigma
 
     def sample_with_step_graph(
@@ -190,9 +204,9 @@ class OnnxPolicy:
         k = 0
         for step in plan:
             dt = np.float32(step.t1 - step.t0)
-            velocity, sigma = self.velocity_sigma(obs_rep, u, step.t0, sessions)
+            velocity, sigma = self.velocity_sigma(obs_rep, u, step.t0, sessions, step.prefix)
             if step.second_order:
-                v_end, _ = self.velocity_sigma(obs_rep, u + dt * velocity, step.t1, sessions)
+                v_end, _ = self.velocity_sigma(obs_rep, u + dt * velocity, step.t1, sessions, step.prefix)
                 velocity = np.float32(0.5) * (velocity + v_end)
             u = u + dt * velocity
             if step.noisy:

@@ -25,6 +25,21 @@ TINY = [
 ]  # fmt: skip
 
 
+def default_float_mode() -> None:
+    """Clear flush-to-zero on this thread (glibc's ``fesetenv(FE_DFL_ENV)``).
+
+    ONNX Runtime sessions made with ``session.set_denormal_as_zero`` (the service's) set
+    FTZ/DAZ on the thread that creates them, and Hypothesis refuses to generate floats
+    on a thread where subnormals cannot be represented.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("m")
+    if name:
+        ctypes.CDLL(name).fesetenv(ctypes.c_void_p(-1))  # FE_DFL_ENV is (const fenv_t *) -1
+
+
 def run_module(module: str, *args: str, timeout: float = 300, check: bool = False) -> subprocess.CompletedProcess:
     """Run ``python -m module args`` from the repository root, as a user would."""
     proc = subprocess.run([PYTHON, "-m", module, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)

@@ -183,3 +183,34 @@ def test_offline_evaluation_grid(tiny_model):
     ]:
         bad = run_module("training.evaluate", str(tiny_model), *args)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
+    """load_onnx_weights is the inverse of export: the loaded networks give the run's outputs."""
+    from training.onnx_graphs import load_onnx_weights
+
+    fields, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run))
+    fresh, fresh_critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run))
+    actor, fresh_actor = fields.sde, fresh.sde
+    torch.manual_seed(1)
+    for p in [*fresh_actor.parameters(), *fresh_critic.parameters()]:
+        torch.nn.init.normal_(p)
+    load_onnx_weights(tiny_model / "actor.onnx", tiny_model / "critic.onnx", fresh_actor, fresh_critic)
+    obs, u, t = torch.randn(5, actor.obs_dim), torch.randn(5, actor.act_dim), torch.rand(5, 1)
+    with torch.no_grad():
+        for a, b in zip(actor(obs, u, t), fresh_actor(obs, u, t)):
+            assert torch.equal(a, b)
+        assert torch.allclose(critic(obs, u), fresh_critic(obs, u), atol=0, rtol=0)
+
+
+def test_flush_subnormals_zeroes_subnormal_results():
+    from training.numerics import flush_subnormals
+
+    try:
+        flush_subnormals(False)  # an ONNX Runtime session made earlier in this process may have set it
+        tiny = torch.tensor([1e-39, 3e-42])  # subnormal in float32
+        assert (tiny * 1.0 > 0).all()
+        assert flush_subnormals(True)
+        assert torch.equal(tiny * 1.0, torch.zeros(2))
+    finally:
+        flush_subnormals(False)

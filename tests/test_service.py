@@ -15,7 +15,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 
-from tests.conftest import REPO, serve
+from tests.conftest import REPO, default_float_mode, serve
 
 MODEL = "MultiGoal-v0"
 
@@ -307,6 +307,7 @@ def test_schemathesis_finds_no_server_error(model_dir, monkeypatch):
     from service.app import app
 
     with TestClient(app):  # the lifespan loads the models
+        default_float_mode()  # Hypothesis needs subnormal floats on this thread
         schema = schemathesis.openapi.from_asgi("/openapi.json", app)
         operations = [result.ok() for result in schema.get_all_operations()]
         assert any(op.path == "/act" for op in operations)

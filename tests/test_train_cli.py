@@ -215,6 +215,12 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
     assert out.stat().st_size > 10_000
     again = run_module("training.baselines", *args, "--out", str(sac))
     assert again.returncode == 2 and "already exists" in again.stderr
+    # --resume keeps a finished run as it is and starts an unfinished one over.
+    kept = run_module("training.baselines", *args, "--out", str(sac), "--resume", check=True)
+    assert "finished already" in kept.stderr and [int(r["step"]) for r in read_metrics(sac)] == [150, 300]
+    (sac / "sac.zip").unlink()
+    redone = run_module("training.baselines", *args, "--eval-episodes", "2", "--out", str(sac), "--resume", check=True)
+    assert "starts over" in redone.stderr and [int(r["step"]) for r in read_metrics(sac)] == [150, 300]
     for flag, value, message in [
         ("--steps", "0", "--steps must be at least 1"),
         ("--eval-every", "0", "--eval-every must be at least 1"),
@@ -235,6 +241,9 @@ def test_throughput_bench_and_update_profile_print_their_figures():
     assert result["env_step_ratio"] == pytest.approx(
         result["trfp"]["env_steps_per_s"] / result["sac"]["env_steps_per_s"]
     )
+    # The case from the shipped model's trained weights (where subnormals appear) runs by default.
+    assert result["subnormals_flushed"] is True
+    assert result["trained_weights"].endswith("Hopper-v5") and result["trfp_trained"]["updates_per_s"] > 0
     profile = run_module("training.profile_update", "--threads", "1", "--rows", "3")
     assert profile.returncode == 0, profile.stderr
     assert "aten::" in profile.stdout and "GFLOP/s on 2.20 GFLOP" in profile.stdout

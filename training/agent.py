@@ -20,14 +20,38 @@ from training.flow import (
     standard_normal_log_prob,
     stochastic_tail,
 )
-from training.networks import FlowActor, TwinCritic
+from training.networks import FlowActor, TwinCritic, VelocityFields
+
+
+def build_actors(config: TrainConfig, obs_dim: int, act_dim: int) -> tuple[FlowActor, FlowActor | None]:
+    """The actor networks of a config: v_sde (with sigma head) and, for a separate prefix, v_ode.
+
+    ``shared``: one network serves as both fields, the second item is None.
+    """
+    actor = FlowActor(obs_dim, act_dim, tuple(config.hidden_sizes))
+    if config.prefix_network == "shared":
+        return actor, None
+    return actor, FlowActor(obs_dim, act_dim, tuple(config.hidden_sizes), sigma_head=False)
+
+
+def build_sampler(config: TrainConfig) -> SamplerSpec:
+    """The card's sampler section of a config (training K, L, solver, N, prefix network)."""
+    return SamplerSpec(
+        steps=config.flow_steps,
+        tail=config.tail_steps,
+        solver=config.solver,
+        default_candidates=config.eval_candidates,
+        prefix_network=config.prefix_network,
+    )
 
 
 class TRFPAgent:
-    """Flow actor, twin critics with targets, and the temperature alpha.
+    """Flow actor(s), twin critics with targets, and the temperature alpha.
 
     The narrow interface the trainer uses: ``explore`` (the full stochastic hybrid
     sampler), ``act`` (deterministic transport with Q-guided selection), ``update``.
+    ``actor`` is v_sde (and v_ode too with a shared prefix); ``ode_actor`` is the separate
+    prefix network v_ode, or None.
     """
 
     def __init__(
@@ -44,7 +68,10 @@ class TRFPAgent:
         high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
         self.action_scale, self.action_bias = (high - low) / 2.0, (high + low) / 2.0
 
-        self.actor = FlowActor(obs_dim, self.act_dim, tuple(config.hidden_sizes)).to(device)
+        actor, ode_actor = build_actors(config, obs_dim, self.act_dim)
+        self.actor = actor.to(device)
+        self.ode_actor = None if ode_actor is None else ode_actor.to(device)
+        self.fields = VelocityFields(self.ode_actor or self.actor, self.actor)
         self.critic = TwinCritic(obs_dim, self.act_dim, config.critic_sizes).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(np.log(config.init_alpha), dtype=torch.float32, device=device)
@@ -54,20 +81,19 @@ class TRFPAgent:
         self._online_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        # A separate v_ode has its own Adam state, so L_fm is scaled on its own.
+        self.ode_opt = None
+        if self.ode_actor is not None:
+            self.ode_opt = torch.optim.Adam(self.ode_actor.parameters(), lr=config.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
 
-        self.sampler = SamplerSpec(
-            steps=config.flow_steps,
-            tail=config.tail_steps,
-            solver=config.solver,
-            default_candidates=config.eval_candidates,
-        )
+        self.sampler = build_sampler(config)
         train_plan = transport_plan(config.flow_steps, self.sampler, stochastic=True)
         cut = gradient_cut(config.flow_steps, config.tail_steps)
         self.prefix_plan, self.tail_plan = train_plan[:cut], train_plan[cut:]
         # Straightening times t ~ U[0, (K-L)/K]: the ODE prefix interval (Sec. 4.4).
-        self.prefix_end = (config.flow_steps - config.tail_steps) / config.flow_steps
+        self.prefix_end = self.sampler.prefix_end
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -84,8 +110,10 @@ class TRFPAgent:
         first tail velocity.
         """
         eps = torch.randn(len(self.tail_plan), *u_cut.shape, device=self.device)
-        u_end, tail_log_prob, first_velocity = stochastic_tail(self.actor, obs, u_cut, self.tail_plan, eps)
-        log_prob = standard_normal_log_prob(u0) + tail_log_prob - squash_log_det(u_end, self.action_scale)
+        u_end, tail_log_prob, first_velocity = stochastic_tail(self.fields, obs, u_cut, self.tail_plan, eps)
+        log_prob = tail_log_prob - squash_log_det(u_end, self.action_scale)
+        if self.config.surrogate_u0:  # the ablation --no-surrogate-u0 leaves it out
+            log_prob = log_prob + standard_normal_log_prob(u0)
         return squash(u_end, self.action_scale, self.action_bias), log_prob, u_end, first_velocity
 
     @torch.no_grad()
@@ -93,7 +121,7 @@ class TRFPAgent:
         """One action from the full stochastic hybrid sampler (acting while training)."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         u0 = torch.randn(1, self.act_dim, device=self.device)
-        u_cut = integrate(self.actor, obs_t, u0, self.prefix_plan)
+        u_cut = integrate(self.fields, obs_t, u0, self.prefix_plan)
         action, _, _, _ = self._sample(obs_t, u_cut, u0)
         return action[0].cpu().numpy()
 
@@ -103,7 +131,7 @@ class TRFPAgent:
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(-1, self.obs_dim)
         noise = torch.randn(obs_t.shape[0], n_candidates, self.act_dim, device=self.device)
         plan = transport_plan(n_steps, self.sampler, stochastic=False)
-        actions, _ = select_actions(self.actor, self.critic, obs_t, noise, plan, self.action_scale, self.action_bias)
+        actions, _ = select_actions(self.fields, self.critic, obs_t, noise, plan, self.action_scale, self.action_bias)
         return actions.cpu().numpy().reshape(np.shape(obs)[:-1] + (self.act_dim,))
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
@@ -116,7 +144,7 @@ class TRFPAgent:
         with torch.no_grad():
             obs_both = torch.cat([batch.obs, batch.next_obs])
             u0_both = torch.randn(2 * n, self.act_dim, device=self.device)
-            u_cut_both = integrate(self.actor, obs_both, u0_both, self.prefix_plan)
+            u_cut_both = integrate(self.fields, obs_both, u0_both, self.prefix_plan)
             u0, next_u0 = u0_both[:n], u0_both[n:]
             u_cut, next_u_cut = u_cut_both[:n], u_cut_both[n:]
 
@@ -140,11 +168,17 @@ class TRFPAgent:
             torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
 
         # Actor: truncated RL loss through the tail (line 9) plus straightening (line 10).
+        # With a separate prefix the two terms reach disjoint networks: L_trunc trains
+        # v_sde alone and L_fm trains v_ode alone, each through its own optimizer.
         total, log_prob, actor_metrics = self.actor_loss(batch.obs, u0, u_cut)
         metrics.update(actor_metrics)
         self.actor_opt.zero_grad(set_to_none=True)
+        if self.ode_opt is not None:
+            self.ode_opt.zero_grad(set_to_none=True)
         total.backward()
         self.actor_opt.step()
+        if self.ode_opt is not None:
+            self.ode_opt.step()
 
         # Temperature (line 12).
         alpha_loss = losses.alpha_loss(self.log_alpha, log_prob, self.target_entropy)
@@ -163,28 +197,40 @@ class TRFPAgent:
         Returns the total loss, the surrogate log-likelihood of the sampled actions (for
         alpha) and metrics.
         """
+        rl_loss, fm_loss, log_prob = self.actor_loss_terms(obs, u0, u_cut)
+        metrics = {"actor_loss": rl_loss.detach()}
+        total = rl_loss
+        if fm_loss is not None:
+            total = total + self.config.fm_weight * fm_loss
+            metrics["fm_loss"] = fm_loss.detach()
+        return total, log_prob, metrics
+
+    def actor_loss_terms(
+        self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """L_trunc (Eq. trunc_obj) and L_fm (Eq. lfm, None when straightening is off), unweighted.
+
+        Also returns the surrogate log-likelihood of the sampled actions.
+        """
         cfg = self.config
         u_cut = u_cut.detach()  # truncated gradient: nothing flows into the prefix (Sec. 4.3)
         action, log_prob, _, first_velocity = self._sample(obs, u_cut, u0)
         rl_loss = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(obs, action, detach=True))
-        metrics = {"actor_loss": rl_loss.detach()}
-        total = rl_loss
-        if cfg.straightening and cfg.fm_weight > 0:
-            with torch.no_grad():
-                # Noise-free rollout from the same u0: the prefix (shared) and the tail with
-                # eps = 0, whose first step has the velocity the stochastic tail just used.
-                first = self.tail_plan[0]
-                u_target = u_cut + (first.t1 - first.t0) * first_velocity
-                u_target = integrate(self.actor, obs, u_target, self.tail_plan[1:])
-            t = torch.rand(obs.shape[0], 1, device=self.device) * self.prefix_end
-            fm_loss = losses.straightening_loss(self.actor, obs, u0, u_target, t)
-            total = total + cfg.fm_weight * fm_loss
-            metrics["fm_loss"] = fm_loss.detach()
-        return total, log_prob, metrics
+        if not (cfg.straightening and cfg.fm_weight > 0):
+            return rl_loss, None, log_prob
+        with torch.no_grad():
+            # Noise-free rollout from the same u0: the prefix (shared) and the tail with
+            # eps = 0, whose first step has the velocity the stochastic tail just used.
+            first = self.tail_plan[0]
+            u_target = u_cut + (first.t1 - first.t0) * first_velocity
+            u_target = integrate(self.fields, obs, u_target, self.tail_plan[1:])
+        t = torch.rand(obs.shape[0], 1, device=self.device) * self.prefix_end
+        fm_loss = losses.straightening_loss(self.fields.ode, obs, u0, u_target, t)
+        return rl_loss, fm_loss, log_prob
 
     def state_dict(self) -> dict:
         """Everything needed to continue training (networks, optimizers, alpha)."""
-        return {
+        state = {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "critic_target": self.critic_target.state_dict(),
@@ -193,6 +239,9 @@ class TRFPAgent:
             "critic_opt": self.critic_opt.state_dict(),
             "alpha_opt": self.alpha_opt.state_dict(),
         }
+        if self.ode_actor is not None:
+            state.update(ode_actor=self.ode_actor.state_dict(), ode_opt=self.ode_opt.state_dict())
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         """Inverse of ``state_dict``."""
@@ -204,3 +253,6 @@ class TRFPAgent:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.alpha_opt.load_state_dict(state["alpha_opt"])
+        if self.ode_actor is not None:
+            self.ode_actor.load_state_dict(state["ode_actor"])
+            self.ode_opt.load_state_dict(state["ode_opt"])

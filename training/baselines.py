@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -21,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.checkpoint import MetricsCSV
+from training.checkpoint import MetricsCSV, read_metrics
 from training.config import check_flags
 from training.envs import UsageError, make_env, run_episodes
+from training.numerics import flush_subnormals
 from training.train import EVAL_SEED_OFFSET
 
 FIELDS = ("step", "wall_time_s", "env_steps_per_s", "return_mean", "return_std")
@@ -35,8 +37,17 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
     from stable_baselines3.common.callbacks import BaseCallback
 
     if args.out.exists() and any(args.out.iterdir()):
-        raise UsageError(f"run folder {args.out} already exists; choose another --out")
+        if not args.resume:
+            raise UsageError(f"run folder {args.out} already exists; choose another --out (or pass --resume)")
+        rows = read_metrics(args.out)
+        if (args.out / "sac.zip").exists() and rows:
+            print(f"{args.out} has finished already", file=sys.stderr)
+            return {k: float(v) for k, v in rows[-1].items()}
+        # No replay-buffer checkpoint for SAC here: an unfinished run starts over.
+        print(f"{args.out} is unfinished; SAC runs have no checkpoint, so it starts over", file=sys.stderr)
+        shutil.rmtree(args.out)
     env, eval_env = make_env(args.env, seed=args.seed), make_env(args.env)
+    flush_subnormals()  # SB3's torch too (training.numerics)
     if args.threads:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -124,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--device", default="auto")
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument(
+        "--resume", action="store_true", help="a finished --out is kept as it is; an unfinished one starts over"
+    )
     args = p.parse_args(argv)
     checks = [
         (args.steps >= 1, "--steps must be at least 1"),

@@ -14,15 +14,19 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from model_format import ACTOR_FILE, CRITIC_FILE, load_card
 from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
 from training.envs import make_env
 from training.flow import gradient_cut
+from training.numerics import flush_subnormals
+from training.onnx_graphs import load_onnx_weights
 
 
 def mlp_macs(sizes: list[int]) -> int:
@@ -63,13 +67,20 @@ def fill(buffer: ReplayBuffer, env, n: int, seed: int) -> np.ndarray:
     return obs
 
 
-def bench_trfp(env_id: str, updates: int, steps: int, warmup: int) -> dict:
-    """TRFP updates/s on a filled buffer, then env steps/s of the full training step."""
+def bench_trfp(env_id: str, updates: int, steps: int, warmup: int, weights: Path | None = None) -> dict:
+    """TRFP updates/s on a filled buffer, then env steps/s of the full training step.
+
+    ``weights``: a model folder whose trained actor and critics the networks start from
+    (trained values are where subnormal floats appear; fresh networks have none).
+    """
     config = TrainConfig(env=env_id)
     env = make_env(env_id, seed=0)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(0)
     agent = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
+    if weights is not None:
+        load_onnx_weights(weights / ACTOR_FILE, weights / CRITIC_FILE, agent.actor, agent.critic)
+        agent.critic_target.load_state_dict(agent.critic.state_dict())
     buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
     obs = fill(buffer, env, 2_000, seed=0)
     for _ in range(warmup):
@@ -132,28 +143,67 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200, help="timed whole training steps of each algorithm")
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    p.add_argument(
+        "--trained-weights",
+        type=Path,
+        default=None,
+        help="model folder to start a second TRFP case from (default: models/ENV if shipped; 'none' to skip)",
+    )
+    p.add_argument(
+        "--no-flush-subnormals",
+        action="store_true",
+        help="leave subnormal floats on (to measure what the flush saves)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    flushed = False if args.no_flush_subnormals else flush_subnormals()
     if args.threads:
         torch.set_num_threads(args.threads)
+    weights = args.trained_weights
+    if weights is None and (Path("models") / args.env).is_dir():
+        weights = Path("models") / args.env
+    if weights is not None and str(weights) == "none":
+        weights = None
+    if weights is not None and load_card(weights).env_id != args.env:
+        p.error(f"--trained-weights {weights} was trained on another env than {args.env}")
     trfp = bench_trfp(args.env, args.updates, args.steps, args.warmup)
+    trained = bench_trfp(args.env, args.updates, args.steps, args.warmup, weights) if weights else None
     sac = bench_sac(args.env, args.updates, args.steps, args.warmup)
     result = {
         "env": args.env,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
+        "subnormals_flushed": flushed,
         "trfp": trfp,
         "sac": sac,
         "update_ratio": trfp["updates_per_s"] / sac["updates_per_s"],
         "env_step_ratio": trfp["env_steps_per_s"] / sac["env_steps_per_s"],
     }
+    if trained:
+        result.update(
+            trained_weights=str(weights),
+            trfp_trained=trained,
+            trained_env_step_ratio=trained["env_steps_per_s"] / sac["env_steps_per_s"],
+            trained_over_fresh=trained["updates_per_s"] / trfp["updates_per_s"],
+        )
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{args.env}, 3x256 Mish, batch 256, one update per env step, {result['threads']} torch threads")
+    print(
+        f"{args.env}, 3x256 Mish, batch 256, one update per env step, {result['threads']} torch threads, "
+        f"subnormals {'flushed' if flushed else 'NOT flushed'}"
+    )
     print(f"{'':24}{'TRFP':>12}{'SB3 SAC':>12}{'ratio':>8}")
     for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
         print(f"{name:24}{trfp[key]:12.1f}{sac[key]:12.1f}{trfp[key] / sac[key]:8.2f}")
+    if trained:
+        print(f"TRFP from the trained weights of {weights} (fresh SAC beside it):")
+        for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
+            print(f"{name:24}{trained[key]:12.1f}{sac[key]:12.1f}{trained[key] / sac[key]:8.2f}")
+        print(
+            f"trained / fresh TRFP updates/s: {result['trained_over_fresh']:.2f} "
+            "(near 1 with subnormals flushed; about 0.5 without the flush, docs/throughput.md)"
+        )
     print(f"TRFP update: {trfp['update_flops'] / 1e9:.2f} GFLOP, {trfp['achieved_gflops']:.1f} GFLOP/s achieved")
     return 0
 

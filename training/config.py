@@ -44,9 +44,20 @@ class TrainConfig:
     flow_steps: int = _opt(4, "K, flow steps of the hybrid sampler (appendix: 4)")
     tail_steps: int = _opt(1, "L, stochastic tail steps, the last L of K (appendix: 1); 0 = tail off")
     solver: str = _opt("heun", "ODE solver of the deterministic prefix", choices=("heun", "euler"))
+    prefix_network: str = _opt(
+        "shared",
+        "'shared': one network is v_ode and v_sde; 'separate': v_ode is its own network trained by "
+        "straightening alone, v_sde by the RL loss alone (Sec. 4.3's decoupling)",
+        choices=("shared", "separate"),
+    )
     fm_weight: float = _opt(0.1, "lambda_fm, weight of the flow straightening loss (appendix: 0.1)")
     straightening: bool = _opt(True, "flow straightening regularization (ablation: --no-straightening)")
     target_entropy: float | None = _opt(None, "alpha's entropy target (default -dim(A))")
+    surrogate_u0: bool = _opt(
+        True,
+        "count log N(u0) in the surrogate log-likelihood (Eq. surrogate_logp); ablation --no-surrogate-u0 "
+        "drops it from the critic target, actor and alpha losses",
+    )
     init_alpha: float = _opt(1.0, "initial temperature alpha (SAC's 1.0; not in the table)")
     learning_starts: int = _opt(5000, "uniform random actions before learning starts")
     updates_per_step: int = _opt(1, "gradient updates per env step")
@@ -66,6 +77,11 @@ class TrainConfig:
             (
                 self.tail_steps <= self.flow_steps,
                 f"--tail-steps (L={self.tail_steps}) must not exceed --flow-steps (K={self.flow_steps})",
+            ),
+            (
+                self.prefix_network == "shared" or self.tail_steps >= 1,
+                "--prefix-network separate needs a stochastic tail (--tail-steps 1 or more): with L = 0 the "
+                "RL loss would train no network",
             ),
             (len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1, "--hidden-sizes must be positive widths"),
             (

@@ -2,9 +2,10 @@
 
     python -m training.export RUN_DIR [--out models/NAME]
 
-Writes ``actor.onnx``, ``critic.onnx``, ``policy.onnx`` and ``model.json`` (see
-``model_format``) into a temporary folder and renames it into place, after checking
-that ONNX Runtime reproduces the PyTorch sampler on random inputs.
+Writes ``actor.onnx``, ``critic.onnx``, ``policy.onnx`` (plus ``prefix_actor.onnx`` for a
+separate prefix network) and ``model.json`` (see ``model_format``) into a temporary
+folder and renames it into place, after checking that ONNX Runtime reproduces the
+PyTorch sampler on random inputs.
 """
 
 from __future__ import annotations
@@ -20,21 +21,22 @@ from model_format import (
     ACTOR_FILE,
     CRITIC_FILE,
     POLICY_FILE,
+    PREFIX_ACTOR_FILE,
     ActionSpec,
     EvalResult,
     ModelCard,
-    SamplerSpec,
     TimeEncoding,
     TrainingInfo,
     transport_plan,
     write_model_folder,
 )
+from training.agent import build_actors, build_sampler
 from training.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint, load_config
 from training.config import TrainConfig
 from training.envs import UsageError
 from training.flow import score_candidates
-from training.networks import TIME_FREQUENCIES, FlowActor, TwinCritic
-from training.onnx_graphs import actor_model, critic_model, policy_model
+from training.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
+from training.onnx_graphs import actor_model, critic_model, policy_model, prefix_actor_model
 
 PARITY_TOLERANCE = 1e-5
 TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
@@ -72,12 +74,7 @@ def build_card(name: str, config: TrainConfig, state: dict) -> ModelCard:
         act_dim=len(state["action_low"]),
         action=ActionSpec(low=state["action_low"], high=state["action_high"]),
         time_encoding=TimeEncoding(frequencies=list(TIME_FREQUENCIES)),
-        sampler=SamplerSpec(
-            steps=config.flow_steps,
-            tail=config.tail_steps,
-            solver=config.solver,
-            default_candidates=config.eval_candidates,
-        ),
+        sampler=build_sampler(config),
         training=TrainingInfo(
             env_steps=state["step"],
             seed=config.seed,
@@ -90,14 +87,16 @@ def build_card(name: str, config: TrainConfig, state: dict) -> ModelCard:
     )
 
 
-def build_networks(config: TrainConfig, state: dict) -> tuple[FlowActor, TwinCritic]:
-    """The actor and critics of a checkpoint, in eval mode on the CPU."""
+def build_networks(config: TrainConfig, state: dict) -> tuple[VelocityFields, TwinCritic]:
+    """The velocity fields (v_ode, v_sde) and critics of a checkpoint, in eval mode on the CPU."""
     obs_dim, act_dim = state["obs_dim"], len(state["action_low"])
-    actor = FlowActor(obs_dim, act_dim, tuple(config.hidden_sizes))
+    actor, ode_actor = build_actors(config, obs_dim, act_dim)
     critic = TwinCritic(obs_dim, act_dim, config.critic_sizes)
     actor.load_state_dict(state["agent"]["actor"])
     critic.load_state_dict(state["agent"]["critic"])
-    return actor.eval(), critic.eval()
+    if ode_actor is not None:
+        ode_actor.load_state_dict(state["agent"]["ode_actor"])
+    return VelocityFields((ode_actor or actor).eval(), actor.eval()), critic.eval()
 
 
 def parity_gap(chosen: np.ndarray, candidates: np.ndarray, scores: np.ndarray) -> float:
@@ -112,7 +111,7 @@ def parity_gap(chosen: np.ndarray, candidates: np.ndarray, scores: np.ndarray) -
     return float(np.where(near_best, distance, np.inf).min(axis=1).max())
 
 
-def check_parity(actor: FlowActor, critic: TwinCritic, card: ModelCard, models: dict[str, bytes]) -> float:
+def check_parity(actor: VelocityFields, critic: TwinCritic, card: ModelCard, models: dict[str, bytes]) -> float:
     """Largest action difference between ``policy.onnx`` and PyTorch on random inputs."""
     import onnxruntime as ort
 
@@ -136,15 +135,17 @@ def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> Mode
     """Export ``run_dir`` to the model folder ``out``; returns the written card."""
     config, state = load_run(run_dir, allow_unfinished)
     card = build_card(out.name, config, state)
-    actor, critic = build_networks(config, state)
+    fields, critic = build_networks(config, state)
     metadata = {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(card.format_version)}
     models = {
-        ACTOR_FILE: actor_model(actor, metadata),
+        ACTOR_FILE: actor_model(fields.sde, metadata),
         CRITIC_FILE: critic_model(critic, card.obs_dim, card.act_dim, metadata),
-        POLICY_FILE: policy_model(actor, critic, card, metadata),
+        POLICY_FILE: policy_model(fields, critic, card, metadata),
     }
+    if fields.separate:
+        models[PREFIX_ACTOR_FILE] = prefix_actor_model(fields.ode, metadata)
     blobs = {name: model.SerializeToString() for name, model in models.items()}
-    gap = check_parity(actor, critic, card, blobs)
+    gap = check_parity(fields, critic, card, blobs)
     if gap > PARITY_TOLERANCE:
         raise RuntimeError(f"policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
     return write_model_folder(out, card, blobs)

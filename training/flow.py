@@ -11,7 +11,10 @@ import math
 import torch
 
 from model_format import Step
-from training.networks import FlowActor, TwinCritic
+from training.networks import FlowActor, TwinCritic, VelocityFields
+
+# ``actor`` arguments below take one FlowActor (both fields) or a VelocityFields.
+Fields = FlowActor | VelocityFields
 
 LOG_2PI = math.log(2.0 * math.pi)
 LOG_2 = math.log(2.0)
@@ -36,13 +39,15 @@ def squash_log_det(u: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
 
 
 def step_velocity(
-    actor: FlowActor, obs: torch.Tensor, u: torch.Tensor, step: Step
-) -> tuple[torch.Tensor, torch.Tensor]:
+    actor: Fields, obs: torch.Tensor, u: torch.Tensor, step: Step
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Velocity used to advance ``u`` over ``step`` and the log-sigma at its start.
 
     Euler: v(s, u, t0). Heun (explicit trapezoid): the mean of v at t0 and of v at t1
-    after an Euler predictor; it costs two evaluations.
+    after an Euler predictor; it costs two evaluations. Both evaluations use the step's
+    field (v_ode on a prefix step, so Heun's corrector at (K-L)/K too).
     """
+    actor = VelocityFields.of(actor).at(step)
     dt = step.t1 - step.t0
     v0, log_sigma = actor(obs, u, torch.full_like(u[:, :1], step.t0))
     if not step.second_order:
@@ -51,7 +56,7 @@ def step_velocity(
     return torch.add(v0, v1).mul_(0.5), log_sigma
 
 
-def integrate(actor: FlowActor, obs: torch.Tensor, u: torch.Tensor, steps: list[Step]) -> torch.Tensor:
+def integrate(actor: Fields, obs: torch.Tensor, u: torch.Tensor, steps: list[Step]) -> torch.Tensor:
     """Noise-free integration of ``u`` over ``steps`` (noisy steps run with eps = 0)."""
     for step in steps:
         velocity, _ = step_velocity(actor, obs, u, step)
@@ -60,7 +65,7 @@ def integrate(actor: FlowActor, obs: torch.Tensor, u: torch.Tensor, steps: list[
 
 
 def stochastic_tail(
-    actor: FlowActor, obs: torch.Tensor, u: torch.Tensor, steps: list[Step], eps: torch.Tensor
+    actor: Fields, obs: torch.Tensor, u: torch.Tensor, steps: list[Step], eps: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run ``steps`` from ``u``; a noisy step is ``u + v dt + sigma * eps_k`` (Eq. 3).
 
@@ -96,7 +101,7 @@ def gradient_cut(n_steps: int, tail: int) -> int:
 
 @torch.no_grad()
 def score_candidates(
-    actor: FlowActor,
+    actor: Fields,
     critic: TwinCritic,
     obs: torch.Tensor,
     noise: torch.Tensor,
@@ -125,7 +130,7 @@ def score_candidates(
 
 
 def select_actions(
-    actor: FlowActor,
+    actor: Fields,
     critic: TwinCritic,
     obs: torch.Tensor,
     noise: torch.Tensor,

@@ -76,26 +76,61 @@ def time_features(t: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
     return torch.cat([t, torch.sin(wt), torch.cos(wt)], dim=-1)
 
 
-class FlowActor(nn.Module):
-    """One time-conditioned network for both v_ode and v_sde (paper Sec. 4.1).
+def actor_input_dim(obs_dim: int, act_dim: int) -> int:
+    """Width of the actor's input ``[obs, u, t, sin(w t), cos(w t)]``."""
+    return obs_dim + act_dim + 1 + 2 * len(TIME_FREQUENCIES)
 
-    Input ``[obs, u, time_features(t, TIME_FREQUENCIES)]``; output a velocity ``v`` and a noise scale
-    ``sigma`` for the stochastic tail. ``sigma`` is used only on tail steps; the
-    straightening loss shapes ``v`` on the prefix times and the RL loss the tail times.
+
+class FlowActor(nn.Module):
+    """A time-conditioned velocity field v(s, u, t) (paper Sec. 4.1).
+
+    Input ``[obs, u, time_features(t, TIME_FREQUENCIES)]``; output a velocity ``v`` and,
+    with ``sigma_head``, a noise scale ``sigma`` for the stochastic tail (v_sde). Without
+    it the network is a v_ode: velocity only, and ``forward`` returns ``None`` for sigma.
+    With a shared prefix one network is both fields: ``sigma`` is used only on tail steps,
+    the straightening loss shapes ``v`` on the prefix times and the RL loss the tail times.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], sigma_head: bool = True):
         super().__init__()
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.net = mlp(obs_dim + act_dim + 1 + 2 * len(TIME_FREQUENCIES), hidden, 2 * act_dim)
+        self.obs_dim, self.act_dim, self.sigma_head = obs_dim, act_dim, sigma_head
+        out_dim = 2 * act_dim if sigma_head else act_dim
+        self.net = mlp(actor_input_dim(obs_dim, act_dim), hidden, out_dim)
         self.register_buffer("frequencies", torch.tensor(TIME_FREQUENCIES), persistent=False)
 
-    def forward(self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Return ``(velocity, log_sigma)``; ``t`` is [B, 1]."""
+    def forward(self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Return ``(velocity, log_sigma)``; ``t`` is [B, 1]; log_sigma is None without a sigma head."""
         out = self.net(torch.cat([obs, u, time_features(t, self.frequencies)], dim=-1))
+        if not self.sigma_head:
+            return out, None
         velocity, raw = out.split(self.act_dim, dim=-1)
         log_sigma = LOG_SIGMA_MIN + 0.5 * (LOG_SIGMA_MAX - LOG_SIGMA_MIN) * (torch.tanh(raw) + 1.0)
         return velocity, log_sigma
+
+
+class VelocityFields:
+    """The sampler's two fields: v_ode on prefix steps, v_sde on tail steps (Sec. 4.1).
+
+    With a shared prefix (``ode is sde``) one network is both, as built first; with a
+    separate prefix v_ode is its own velocity-only network (Sec. 4.3's decoupling).
+    """
+
+    def __init__(self, ode, sde):
+        self.ode, self.sde = ode, sde
+
+    @classmethod
+    def of(cls, actor) -> VelocityFields:
+        """``actor`` itself if it is a ``VelocityFields``, else one network for both fields."""
+        return actor if isinstance(actor, VelocityFields) else cls(actor, actor)
+
+    def at(self, step):
+        """The field that integrates ``step`` (``model_format.Step.prefix``)."""
+        return self.ode if step.prefix else self.sde
+
+    @property
+    def separate(self) -> bool:
+        """Whether v_ode is a network of its own."""
+        return self.ode is not self.sde
 
 
 class TwinCritic(nn.Module):

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 import onnx
+import torch
 from onnx import TensorProto, helper, numpy_helper
 
-from model_format import ModelCard
-from training.networks import LOG_SIGMA_MAX, LOG_SIGMA_MIN, TIME_FREQUENCIES, FlowActor, TwinCritic
+from model_format import TIME_TOLERANCE, ModelCard
+from training.networks import LOG_SIGMA_MAX, LOG_SIGMA_MIN, TIME_FREQUENCIES, FlowActor, TwinCritic, VelocityFields
 
 OPSET = 18
 FLOAT = TensorProto.FLOAT
@@ -184,6 +185,21 @@ def actor_model(actor: FlowActor, metadata: dict[str, str]) -> onnx.ModelProto:
     )
 
 
+def prefix_actor_model(ode_actor: FlowActor, metadata: dict[str, str]) -> onnx.ModelProto:
+    """One evaluation of a separate prefix field v_ode: ``(obs, u, t) -> velocity``."""
+    g = GraphBuilder()
+    velocity = ActorWeights(g, ode_actor).velocity(g, "obs", "u", "t")
+    g.nodes.append(helper.make_node("Identity", [velocity], ["velocity"]))
+    a, d = ode_actor.act_dim, ode_actor.obs_dim
+    return _model(
+        g,
+        "trfp_prefix_actor",
+        [_io("obs", ["batch", d]), _io("u", ["batch", a]), _io("t", ["batch", 1])],
+        [_io("velocity", ["batch", a])],
+        metadata,
+    )
+
+
 def critic_model(critic: TwinCritic, obs_dim: int, act_dim: int, metadata: dict[str, str]) -> onnx.ModelProto:
     """The twin critics."""
     g = GraphBuilder()
@@ -199,18 +215,23 @@ def critic_model(critic: TwinCritic, obs_dim: int, act_dim: int, metadata: dict[
     )
 
 
-def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata: dict[str, str]) -> onnx.ModelProto:
+def policy_model(
+    actor: FlowActor | VelocityFields, critic: TwinCritic, card: ModelCard, metadata: dict[str, str]
+) -> onnx.ModelProto:
     """Deterministic transport for a runtime number of steps, then Q-guided selection.
 
     Step ``i`` of ``steps`` integrates from ``i/steps`` to ``(i+1)/steps``: a Heun step
     when the solver is Heun and the step ends inside the ODE prefix, an Euler step
-    otherwise (the rule of ``model_format.transport_plan``). Candidate ``j`` of
-    observation ``b`` starts from ``noise[b, j]``; the action with the largest
-    min(q1, q2) is returned.
+    otherwise (the rule of ``model_format.transport_plan``); a step starting inside the
+    prefix uses v_ode, a later one v_sde (the same weights with a shared prefix).
+    Candidate ``j`` of observation ``b`` starts from ``noise[b, j]``; the action with the
+    largest min(q1, q2) is returned.
     """
+    fields = VelocityFields.of(actor)
     g = GraphBuilder()
     a, d = card.act_dim, card.obs_dim
-    actor_w = ActorWeights(g, actor)
+    actor_w = ActorWeights(g, fields.sde)
+    ode_w = ActorWeights(g, fields.ode) if fields.separate else actor_w
     critic_w = CriticWeights(g, critic)
     i64 = lambda hint, v: g.const(hint, np.array(v, dtype=np.int64))  # noqa: E731
     f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
@@ -238,7 +259,7 @@ def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata
     steps_f = g.op("Cast", ["steps"], to=FLOAT)
     dt = g.op("Div", [f32("one_f", 1.0), steps_f])
     heun_solver = card.sampler.solver == "heun"
-    prefix_end = (card.sampler.steps - card.sampler.tail) / card.sampler.steps
+    prefix_end = card.sampler.prefix_end
 
     # Loop body: (iteration, cond, u) -> (cond, u_next).
     body = g.sub()
@@ -250,16 +271,34 @@ def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata
         "And",
         [
             g.const("heun_solver", np.array(heun_solver)),
-            body.op("LessOrEqual", [t1, f32("prefix_end", prefix_end + 1e-6)]),
+            body.op("LessOrEqual", [t1, f32("prefix_end", prefix_end + TIME_TOLERANCE)]),
         ],
     )
-    heun = body.sub()
-    v0 = actor_w.velocity(heun, obs_rep, "u_in", t0_col)
+    heun = body.sub()  # Heun steps end inside the prefix: v_ode for both evaluations
+    v0 = ode_w.velocity(heun, obs_rep, "u_in", t0_col)
     u_pred = heun.op("Add", ["u_in", heun.op("Mul", [v0, dt])])
-    v1 = actor_w.velocity(heun, obs_rep, u_pred, t1_col)
+    v1 = ode_w.velocity(heun, obs_rep, u_pred, t1_col)
     heun.nodes.append(helper.make_node("Mul", [heun.op("Add", [v0, v1]), f32("half", 0.5)], ["v_heun"]))
     euler = body.sub()
-    euler_v = actor_w.velocity(euler, obs_rep, "u_in", t0_col)
+    if fields.separate:  # an Euler step starting inside the prefix is v_ode's, a later one v_sde's
+        ode_branch, sde_branch = euler.sub(), euler.sub()
+        v_ode = ode_w.velocity(ode_branch, obs_rep, "u_in", t0_col)
+        ode_branch.nodes.append(helper.make_node("Identity", [v_ode], ["v_ode_step"]))
+        v_sde = actor_w.velocity(sde_branch, obs_rep, "u_in", t0_col)
+        sde_branch.nodes.append(helper.make_node("Identity", [v_sde], ["v_sde_step"]))
+        in_prefix = euler.op("Less", [t0, f32("prefix_start_bound", prefix_end - TIME_TOLERANCE)])
+        euler_v = euler.op(
+            "If",
+            [in_prefix],
+            then_branch=helper.make_graph(
+                ode_branch.nodes, "ode_euler", [], [helper.make_tensor_value_info("v_ode_step", FLOAT, None)]
+            ),
+            else_branch=helper.make_graph(
+                sde_branch.nodes, "sde_euler", [], [helper.make_tensor_value_info("v_sde_step", FLOAT, None)]
+            ),
+        )
+    else:
+        euler_v = actor_w.velocity(euler, obs_rep, "u_in", t0_col)
     euler.nodes.append(helper.make_node("Identity", [euler_v], ["v_euler"]))
     out_v = helper.make_tensor_value_info("v_heun", FLOAT, None)
     out_e = helper.make_tensor_value_info("v_euler", FLOAT, None)
@@ -288,9 +327,9 @@ def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata
     # branch with the one step from t = 0 to 1 is ~0.05 ms cheaper per call here.
     single = g.sub()
     t0_zero = single.op("Mul", [ones_col, f32("zero_f", 0.0)])
-    v_one = actor_w.velocity(single, obs_rep, u0, t0_zero)
-    if heun_solver and 1.0 <= prefix_end + 1e-6:  # the step rule: Heun only inside the prefix
-        v_end = actor_w.velocity(single, obs_rep, single.op("Add", [u0, v_one]), ones_col)
+    v_one = ode_w.velocity(single, obs_rep, u0, t0_zero)  # one-step sampling is a prefix step
+    if heun_solver and 1.0 <= prefix_end + TIME_TOLERANCE:  # the step rule: Heun only inside the prefix
+        v_end = ode_w.velocity(single, obs_rep, single.op("Add", [u0, v_one]), ones_col)
         v_one = single.op("Mul", [single.op("Add", [v_one, v_end]), f32("half_one", 0.5)])
     single.nodes.append(helper.make_node("Add", [u0, v_one], ["u_one"]))
     multi = g.sub()
@@ -340,3 +379,32 @@ def policy_model(actor: FlowActor, critic: TwinCritic, card: ModelCard, metadata
         [_io("action", ["batch", a]), _io("q_value", ["batch"])],
         metadata,
     )
+
+
+def load_onnx_weights(actor_path, critic_path, actor: FlowActor, critic: TwinCritic) -> None:
+    """Copy the weights of an exported ``actor.onnx`` / ``critic.onnx`` into torch modules.
+
+    The inverse of ``ActorWeights`` / ``CriticWeights`` (initializer names in layer order);
+    used to start benchmarks from trained values (their subnormals are what slowed long runs).
+    """
+
+    def by_prefix(model: onnx.ModelProto, prefix: str) -> list[np.ndarray]:
+        return [numpy_helper.to_array(i) for i in model.graph.initializer if i.name.rsplit("_", 1)[0] == prefix]
+
+    a_model, c_model = onnx.load(str(actor_path)), onnx.load(str(critic_path))
+    weights = by_prefix(a_model, "actor_w")
+    biases = by_prefix(a_model, "actor_b")
+    weights.append(np.concatenate(by_prefix(a_model, "actor_wv") + by_prefix(a_model, "actor_ws")))
+    biases.append(np.concatenate(by_prefix(a_model, "actor_bv") + by_prefix(a_model, "actor_bs")))
+    layers = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+    if len(layers) != len(weights):
+        raise ValueError(f"{actor_path} has {len(weights)} layers, the actor {len(layers)}")
+    with torch.no_grad():
+        for layer, w, b in zip(layers, weights, biases):
+            layer.weight.copy_(torch.as_tensor(np.array(w)))
+            layer.bias.copy_(torch.as_tensor(np.array(b)))
+        for j in range(2):
+            for param, w in zip(critic.weights, by_prefix(c_model, f"q{j + 1}_w")):
+                param[j].copy_(torch.as_tensor(np.array(w)))
+            for param, b in zip(critic.biases, by_prefix(c_model, f"q{j + 1}_b")):
+                param[j, 0].copy_(torch.as_tensor(np.array(b)))

@@ -20,6 +20,7 @@ from training.bench import fill, trfp_update_flops
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
 from training.envs import make_env
+from training.numerics import flush_subnormals
 
 MATMULS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
 
@@ -31,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--rows", type=int, default=25, help="rows of the profiler table")
     args = p.parse_args(argv)
+    flush_subnormals()
     torch.set_num_threads(args.threads)
     config = TrainConfig(env=args.env)
     env = make_env(args.env, seed=0)

@@ -35,7 +35,9 @@ from training.checkpoint import (
     truncate_metrics,
 )
 from training.config import TrainConfig, add_config_arguments, config_differences, config_from_args
+from training.diagnostics import diagnostics
 from training.envs import UsageError, make_env, run_episodes
+from training.numerics import flush_subnormals
 
 CHECKPOINT_FORMAT = 1
 # Evaluation protocols of the paper (Sec. 4.5): tail dropped, Q-guided selection.
@@ -44,6 +46,9 @@ METRIC_FIELDS = (
     "step", "wall_time_s", "env_steps_per_s", "updates_per_s", "episodes", "train_return",
     "standard_return_mean", "standard_return_std", "one_step_return_mean", "one_step_return_std",
     "critic_loss", "actor_loss", "fm_loss", "alpha", "log_prob", "q_mean",
+    # training.diagnostics, on a replay batch at each evaluation
+    "residual_t0", "residual_prefix_end", "one_step_gap", "rl_fm_grad_ratio", "rl_fm_grad_cosine",
+    "surrogate_log_prob", "mc_log_prob",
 )  # fmt: skip
 EVAL_SEED_OFFSET = 100_000
 
@@ -107,6 +112,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, command: str = "
     config.validate()
     resuming = prepare_run_dir(out, config, resume)
     device = resolve_device(config.device)
+    flush_subnormals()  # before torch starts its worker threads (training.numerics)
     if config.threads:
         torch.set_num_threads(config.threads)
 
@@ -216,6 +222,10 @@ def train(config: TrainConfig, out: Path, resume: bool = False, command: str = "
                     row[f"{protocol}_return_mean"] = result["return_mean"]
                     row[f"{protocol}_return_std"] = result["return_std"]
                 row.update({k: float(v) for k, v in latest.items()})
+                if buffer.size >= config.batch_size:
+                    # On a forked RNG: the diagnostics leave the training's random stream alone.
+                    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+                        row.update(diagnostics(agent, buffer.sample(config.batch_size)))
                 metrics_csv.write({k: row.get(k, "") for k in METRIC_FIELDS})
                 for key, value in row.items():
                     if key != "step" and value != "":

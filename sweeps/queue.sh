@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Run the trials of a queue file, JOBS at a time (default 2: one torch thread each on
+# this 2-core machine), each with its log in runs/logs/. Every line is one resumable
+# command, so running the same queue again continues unfinished trials and skips
+# finished ones (training.train --resume; training.baselines --resume).
+#
+#   nohup sweeps/queue.sh sweeps/decoupled_prefix.queue > runs/logs/queue.log 2>&1 &
+set -euo pipefail
+queue=${1:?usage: sweeps/queue.sh QUEUE_FILE [JOBS]}
+jobs=${2:-2}
+cd "$(dirname "$0")/.."
+mkdir -p runs/logs
+grep -v '^\s*\(#\|$\)' "$queue" | xargs -P "$jobs" -I{} bash -c '
+  cmd="$1"; name=$(sed -E "s/.*--out ([^ ]+).*/\1/" <<<"$cmd" | tr / _)
+  echo "$(date -u +%FT%TZ) start $name"
+  if .venv/bin/python $cmd > "runs/logs/$name.log" 2>&1; then
+    echo "$(date -u +%FT%TZ) done  $name"
+  else
+    echo "$(date -u +%FT%TZ) FAIL  $name (exit $?): $(tail -n 3 "runs/logs/$name.log" | tr "\n" " ")"
+  fi' _ {}
