@@ -22,45 +22,34 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import numpy as np
 
 from clients.remote import RemotePolicy, RemotePolicyError
-
-
-class EvalError(Exception):
-    """A user-facing failure: printed on one line, exit code 2."""
+from envs import UsageError
 
 
 def make_env(env_id: str, num_envs: int, record_video: Path | None):
-    """The env (or vector env) to evaluate on, with a clear error for unknown ids."""
+    """The env (or vector env) to evaluate on (``envs.make_env``: clear errors for bad ids)."""
     import gymnasium as gym
 
-    try:
-        import training  # noqa: F401  (registers MultiGoal-v0; imports no torch)
-    except ImportError:
-        pass
-    from clients.rollout import make_vector_env
+    from envs import make_env as make_checked_env
+    from envs import make_vector_env
 
+    if num_envs > 1:
+        return make_vector_env(env_id, num_envs)
+    if record_video is None:
+        return make_checked_env(env_id)
     try:
-        if num_envs > 1:
-            return make_vector_env(env_id, num_envs)
-        if record_video is None:
-            return gym.make(env_id)
-        try:
-            env = gym.make(env_id, render_mode="rgb_array")
-        except TypeError:
-            raise EvalError(f"{env_id} cannot render frames (no rgb_array render mode); drop --record-video") from None
-        try:  # headless machines may lack OpenGL: find out before any episode runs
-            env.reset(seed=0)
-            env.render()
-        except Exception as exc:
-            env.close()
-            raise EvalError(
-                f"cannot render frames here ({type(exc).__name__}: {exc}); try MUJOCO_GL=egl or osmesa, "
-                "or drop --record-video"
-            ) from None
-        return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
-    except gym.error.Error as exc:
-        raise EvalError(f"unknown or unusable env id {env_id!r} ({exc})") from None
-    except (ImportError, gym.error.DependencyNotInstalled) as exc:
-        raise EvalError(f"env {env_id!r} needs a package that is not installed ({exc})") from None
+        env = make_checked_env(env_id, render_mode="rgb_array")
+    except UsageError as exc:
+        raise UsageError(f"{exc}; drop --record-video") from None
+    try:  # headless machines may lack OpenGL: find out before any episode runs
+        env.reset(seed=0)
+        env.render()
+    except Exception as exc:
+        env.close()
+        raise UsageError(
+            f"cannot render frames here ({type(exc).__name__}: {exc}); try MUJOCO_GL=egl or osmesa, "
+            "or drop --record-video"
+        ) from None
+    return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
 
 
 def evaluate(args: argparse.Namespace) -> dict:
@@ -164,15 +153,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.episodes < 1 or args.num_envs < 1:
-            raise EvalError("--episodes and --num-envs must be at least 1")
+            raise UsageError("--episodes and --num-envs must be at least 1")
         if args.seed < 0:
-            raise EvalError("--seed must be 0 or more (it seeds the envs and the candidates' noise)")
+            raise UsageError("--seed must be 0 or more (it seeds the envs and the candidates' noise)")
         if args.record_video is not None:
             if args.num_envs > 1:
-                raise EvalError("--record-video works with --num-envs 1")
+                raise UsageError("--record-video works with --num-envs 1")
             os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
         summary = evaluate(args)
-    except (EvalError, RemotePolicyError) as exc:
+    except (UsageError, RemotePolicyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.json:

@@ -9,6 +9,7 @@ COPY model_format model_format
 COPY service service
 COPY training training
 COPY clients clients
+COPY envs envs
 RUN python3 -m venv /opt/venv \
  && /opt/venv/bin/pip install --no-cache-dir --upgrade pip \
  && /opt/venv/bin/pip install --no-cache-dir '.[serve]' \

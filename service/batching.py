@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model_format import actor_evaluations
-from service.policy import Actions, OnnxPolicy
+from model_format.runtime import Actions, OnnxPolicy
 
 # Calls this small (rows x actor evaluations per action) run on the event loop itself:
 # ~0.2 ms of ONNX Runtime is cheaper than the ~0.1-0.3 ms round trip through a worker

@@ -59,20 +59,16 @@ async def _reject(send, status: int, message: str) -> None:
 
 
 class BodyLimit:
-    """Answers 413 for a request body over the limit, declared or streamed.
+    """Answers 413 for a request body over ``limit`` bytes, declared or streamed."""
 
-    The limit is the app's ``settings.max_body_bytes`` (read at startup), else ``default``.
-    """
-
-    def __init__(self, app, default: int):
-        self.app, self.default = app, default
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
 
     async def __call__(self, scope, receive, send):
         """Check Content-Length first, then count the bytes as they arrive."""
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        settings = getattr(getattr(scope.get("app"), "state", None), "settings", None)
-        limit = getattr(settings, "max_body_bytes", self.default)
+        limit = self.limit
         message = f"the request body exceeds the limit of {limit} bytes (TRFP_MAX_BODY_BYTES)"
         declared = None
         for name, value in scope.get("headers", []):

@@ -6,7 +6,7 @@ import logging
 from pathlib import Path
 
 from model_format import CARD_FILE, ModelFolderError, card_fingerprint
-from service.policy import OnnxPolicy
+from model_format.runtime import OnnxPolicy
 
 log = logging.getLogger("trfp.service")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 from pydantic import Field, SecretStr
@@ -37,3 +38,7 @@ class Settings(BaseSettings):
     )
     access_log: bool = Field(True, description="one JSON line per request (request id, route, status, latency)")
     api_key: SecretStr | None = Field(None, description="if set, /act needs this key (X-API-Key or Bearer)")
+    instance: str = Field(
+        default_factory=socket.gethostname,
+        description="named in every response's X-Trfp-Instance header (default: the host name)",
+    )

@@ -127,7 +127,7 @@ def test_eval_cli_errors_are_one_line_and_exit_2(server, model_dir):
 
 
 def test_remote_policy_predict_and_batch(server):
-    import training  # noqa: F401
+    import envs  # noqa: F401
 
     env = gym.make("MultiGoal-v0")
     with RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3, env=env) as policy:
@@ -161,8 +161,6 @@ def test_remote_policy_raw_encoding_matches_json(server):
 
 
 def test_vector_env_one_request_per_step(server):
-    import training  # noqa: F401
-
     envs = make_vector_env("MultiGoal-v0", 3)
     with RemotePolicy(server, model="MultiGoal-v0", env=envs) as policy:
         results = run_vector_episodes(envs, policy, 5, seed=0)

@@ -154,10 +154,10 @@ def test_critic_loss_is_the_sum_of_both_mean_squared_residuals():
 def test_alpha_loss_raises_alpha_when_entropy_is_below_target():
     log_alpha = torch.zeros((), requires_grad=True)
     # Entropy -log_prob = -1 below the target 0 -> alpha must grow.
-    losses.alpha_loss(log_alpha, torch.full((8,), 1.0), target_entropy=0.0).backward()
+    losses.alpha_loss(log_alpha, torch.full((8,), 1.0), target_entropy=0.0)[0].backward()
     assert log_alpha.grad < 0  # gradient descent increases log_alpha
     log_alpha.grad = None
-    losses.alpha_loss(log_alpha, torch.full((8,), -5.0), target_entropy=0.0).backward()
+    losses.alpha_loss(log_alpha, torch.full((8,), -5.0), target_entropy=0.0)[0].backward()
     assert log_alpha.grad > 0
 
 
@@ -176,7 +176,7 @@ def test_straightening_loss_target_and_interpolation():
             return self.c.expand_as(x), torch.zeros_like(x)
 
     actor = Constant()
-    loss = losses.straightening_loss(actor, None, u0, u_tg, t)
+    loss, _ = losses.straightening_loss(actor, None, u0, u_tg, t)
     torch.testing.assert_close(seen["x"], t * u_tg.detach() + (1 - t) * u0)
     torch.testing.assert_close(loss, (u_tg.detach() - u0).pow(2).sum(-1).mean())
     loss.backward()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 import torch
 
 from model_format import read_card, transport_plan
-from service.policy import OnnxPolicy
+from model_format.runtime import OnnxPolicy
 from tests.conftest import run_module
 from training.checkpoint import load_checkpoint, load_config, save_checkpoint
 from training.export import build_networks, export_run, parity_gap
@@ -98,7 +99,7 @@ def test_unfinished_checkpoint_is_refused_unless_asked(tiny_run, tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
-    save_checkpoint(run, state | {"finished": False, "step": 200})
+    save_checkpoint(run, dataclasses.replace(state, finished=False, step=200))
     out = tmp_path / "models" / "m"
     proc = run_module("training.export", str(run), "--out", str(out))
     assert proc.returncode == 2 and "checkpoint is unfinished (step 200 of 400)" in proc.stderr

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model_format import SamplerSpec, read_card, transport_plan
-from service.policy import OnnxPolicy
+from model_format.runtime import OnnxPolicy
 from tests.conftest import REPO, TINY, run_module
 from tests.test_export import _torch_candidates
 from training.agent import TRFPAgent
@@ -77,7 +77,7 @@ def test_rl_loss_trains_v_sde_only_and_straightening_v_ode_only():
     with torch.no_grad():
         u_cut = integrate(agent.fields, obs, u0, agent.prefix_plan)
     torch.manual_seed(5)
-    rl_loss, fm_loss, _ = agent.actor_loss_terms(obs, u0, u_cut)
+    (rl_loss, _), (fm_loss, _), _ = agent.actor_loss_terms(obs, u0, u_cut)
     rl_grads = torch.autograd.grad(rl_loss, list(agent.ode_actor.parameters()), allow_unused=True)
     assert all(g is None for g in rl_grads)  # no RL signal reaches v_ode (Sec. 4.3)
     fm_grads = torch.autograd.grad(fm_loss, list(agent.actor.parameters()), allow_unused=True)
@@ -153,11 +153,11 @@ def test_diagnostics_of_both_kinds():
     shared = TRFPAgent(TrainConfig(hidden_sizes=(16, 16)), 3, np.full(2, -2.0), np.full(2, 2.0), torch.device("cpu"))
     batch = _buffer().sample(32)
     out = diagnostics(shared, batch)
-    assert out["rl_fm_grad_ratio"] > 0 and -1 <= out["rl_fm_grad_cosine"] <= 1
-    assert out["residual_t0"] >= 0 and out["residual_prefix_end"] >= 0 and out["one_step_gap"] >= 0
+    assert out["diag/rl_fm_grad_ratio"] > 0 and -1 <= out["diag/rl_fm_grad_cosine"] <= 1
+    assert out["diag/residual_t0"] >= 0 and out["diag/residual_prefix_end"] >= 0 and out["diag/one_step_gap"] >= 0
     assert all(math.isfinite(v) for v in out.values())
     separate = diagnostics(_agent(), batch)
-    assert "rl_fm_grad_ratio" not in separate and math.isfinite(separate["mc_log_prob"])
+    assert "diag/rl_fm_grad_ratio" not in separate and math.isfinite(separate["diag/mc_log_prob"])
 
 
 @pytest.fixture(scope="module")
@@ -173,9 +173,9 @@ def test_separate_run_logs_diagnostics_and_exports_a_prefix_graph(separate_run):
     run, model = separate_run
     rows = read_metrics(run)
     for key in ("residual_t0", "residual_prefix_end", "one_step_gap", "surrogate_log_prob", "mc_log_prob"):
-        assert math.isfinite(float(rows[-1][key])), key
-    assert rows[-1]["rl_fm_grad_ratio"] == ""  # shared-mode diagnostic only
-    assert "ode_actor" in load_checkpoint(run)["agent"]
+        assert math.isfinite(float(rows[-1][f"diag/{key}"])), key
+    assert "diag/rl_fm_grad_ratio" not in rows[-1]  # shared-mode diagnostic only
+    assert "ode_actor" in load_checkpoint(run).agent
     card = read_card(model)
     assert card.sampler.prefix_network == "separate" and "prefix_actor.onnx" in card.files
 

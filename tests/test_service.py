@@ -24,7 +24,9 @@ MODEL = "MultiGoal-v0"
 def client(model_dir, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
     monkeypatch.setenv("TRFP_MAX_BATCH", "64")
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app) as c:
         yield c
@@ -158,7 +160,9 @@ def test_corrupt_and_tampered_folders_are_refused_and_others_load(model_dir, mon
     (model_dir / "broken").mkdir()
     (model_dir / "broken" / "model.json").write_text("{")
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with caplog.at_level(logging.ERROR, logger="trfp.service"), TestClient(app) as c:
         listing = c.get("/models").json()
@@ -172,7 +176,9 @@ def test_corrupt_and_tampered_folders_are_refused_and_others_load(model_dir, mon
 
 def test_not_ready_without_models(tmp_path, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(tmp_path))
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app) as c:
         assert c.get("/healthz").status_code == 200
@@ -184,7 +190,9 @@ def test_not_ready_without_models(tmp_path, monkeypatch):
 def test_api_key(model_dir, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
     monkeypatch.setenv("TRFP_API_KEY", "s3cret")
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app) as c:
         assert post(c, observation=[0.0, 0.0]).status_code == 401
@@ -237,7 +245,9 @@ def test_reload_picks_up_new_and_replaced_models_and_keeps_the_old_when_refused(
     from model_format import ONNX_FILES, read_card, write_model_folder
 
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     source = model_dir / MODEL
     card = read_card(source)
@@ -264,7 +274,9 @@ def test_reload_picks_up_new_and_replaced_models_and_keeps_the_old_when_refused(
 def test_reload_needs_the_api_key(model_dir, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
     monkeypatch.setenv("TRFP_API_KEY", "k")
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app) as c:
         assert c.post("/models/reload").status_code == 401
@@ -275,7 +287,9 @@ def test_reload_needs_the_api_key(model_dir, monkeypatch):
 def test_body_over_the_limit_gets_413_naming_it(model_dir, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
     monkeypatch.setenv("TRFP_MAX_BODY_BYTES", "2048")
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app) as c:
         r = post(c, observations=[[0.0, 0.0]] * 400)
@@ -304,7 +318,9 @@ def test_metrics_in_prometheus_format(client):
 
 def test_schemathesis_finds_no_server_error(model_dir, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app):  # the lifespan loads the models
         default_float_mode()  # Hypothesis needs subnormal floats on this thread
@@ -421,8 +437,8 @@ def test_access_log_line_with_request_id_and_latency(client, caplog):
 def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_model, deterministic):
     import asyncio
 
+    from model_format.runtime import OnnxPolicy
     from service.batching import Batcher
-    from service.policy import OnnxPolicy
 
     policy = OnnxPolicy(tiny_model)
     rng = np.random.default_rng(0)
@@ -454,8 +470,8 @@ def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_m
 def test_batcher_max_wait_gathers_small_requests_into_one_call(tiny_model):
     import asyncio
 
+    from model_format.runtime import OnnxPolicy
     from service.batching import Batcher
-    from service.policy import OnnxPolicy
 
     policy = OnnxPolicy(tiny_model)
     obs = [np.full((1, 2), 0.1 * i, np.float32) for i in range(5)]
@@ -474,7 +490,7 @@ def test_batcher_max_wait_gathers_small_requests_into_one_call(tiny_model):
 
 
 def test_wide_sessions_serve_large_calls_with_the_same_actions(tiny_model):
-    from service.policy import WIDE_MIN_WORK, OnnxPolicy
+    from model_format.runtime import WIDE_MIN_WORK, OnnxPolicy
 
     narrow, wide = OnnxPolicy(tiny_model, 1), OnnxPolicy(tiny_model, 1, wide_threads=2)
     assert wide.wide is not wide.narrow and narrow.wide is narrow.narrow
@@ -503,7 +519,17 @@ def test_concurrent_clients_each_get_their_own_actions(live_server):
 
 def test_service_bench_runs_every_case_without_errors(model_dir):
     proc = subprocess.run(
-        [sys.executable, "-m", "service.bench", "--model-dir", str(model_dir), "--requests", "5", "--seconds", "0.3"]
+        [
+            sys.executable,
+            "-m",
+            "tools.serve_bench",
+            "--model-dir",
+            str(model_dir),
+            "--requests",
+            "5",
+            "--seconds",
+            "0.3",
+        ]
         + ["--json"],
         cwd=REPO,
         capture_output=True,
@@ -525,7 +551,7 @@ def test_service_bench_runs_every_case_without_errors(model_dir):
             assert case[label]["c1"]["requests"] == 5 and case[label]["c16"]["errors"] == 0, (name, label)
         assert case["p50_ratio_c1"] > 0 and case["ort_compute_ms"] > 0
     load = subprocess.run(
-        [sys.executable, "-m", "service.bench", "--model-dir", str(model_dir), "--load", "1", "--clients", "4"],
+        [sys.executable, "-m", "tools.serve_bench", "--model-dir", str(model_dir), "--load", "1", "--clients", "4"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -545,7 +571,9 @@ def test_shipped_default_model_is_served_with_no_configuration(monkeypatch):
     card = load_card(SHIPPED_MODELS / default)
     compose = (REPO / "docker" / "compose.yaml").read_text()
     assert f"TRFP_DEFAULT_MODEL: ${{TRFP_DEFAULT_MODEL:-{default}}}" in compose
-    from service.app import app
+    from service.app import create_app
+
+    app = create_app()
 
     with TestClient(app) as c:
         assert c.get("/models").json()["default"] == default

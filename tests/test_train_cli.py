@@ -11,21 +11,21 @@ import numpy as np
 import pytest
 import torch
 
+from envs import make_env, run_episodes
 from tests.conftest import PYTHON, REPO, TINY, run_module
 from training.checkpoint import load_checkpoint, read_metrics
 from training.config import TrainConfig
-from training.envs import make_env, run_episodes
 
-VARYING = {"wall_time_s", "env_steps_per_s", "updates_per_s"}  # timings differ run to run
+VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # timings differ run to run
 
 
 def test_tiny_run_writes_a_complete_run_folder(tiny_run):
     assert {"config.json", "metrics.csv", "checkpoint.pt", "tb"} <= {p.name for p in tiny_run.iterdir()}
     rows = read_metrics(tiny_run)
     assert [int(r["step"]) for r in rows] == [200, 400]
-    assert float(rows[-1]["critic_loss"]) > 0 and rows[-1]["standard_return_mean"]
+    assert float(rows[-1]["losses/critic"]) > 0 and rows[-1]["eval/standard_return_mean"]
     state = load_checkpoint(tiny_run)
-    assert state["finished"] and state["step"] == 400 and state["buffer"]["size"] == 400
+    assert state.finished and state.step == 400 and state.buffer["size"] == 400
     assert TrainConfig.from_dict(json.loads((tiny_run / "config.json").read_text())).hidden_sizes == (32, 32)
     assert any((tiny_run / "tb").iterdir())
 
@@ -54,11 +54,11 @@ def test_resume_continues_the_run_with_its_buffer(tmp_path):
     out = str(tmp_path / "run")
     run_module("training.train", *TINY, "--steps", "200", "--out", out, check=True)
     first = load_checkpoint(tmp_path / "run")
-    assert first["step"] == 200 and first["finished"]
+    assert first.step == 200 and first.finished
     run_module("training.train", *TINY, "--steps", "400", "--out", out, "--resume", check=True)
     state = load_checkpoint(tmp_path / "run")
-    assert state["step"] == 400 and state["buffer"]["size"] == 400
-    torch.testing.assert_close(state["buffer"]["obs"][:200], first["buffer"]["obs"])
+    assert state.step == 400 and state.buffer["size"] == 400
+    torch.testing.assert_close(state.buffer["obs"][:200], first.buffer["obs"])
     assert [int(r["step"]) for r in read_metrics(tmp_path / "run")] == [200, 400]
 
 
@@ -77,11 +77,11 @@ def test_sigterm_writes_a_checkpoint_and_resume_finishes(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM
     assert "continue with --resume" in err
     state = load_checkpoint(out)
-    assert not state["finished"] and 100 <= state["step"] < 100000
-    finish = state["step"] + 50
+    assert not state.finished and 100 <= state.step < 100000
+    finish = state.step + 50
     args = [*TINY, "--steps", str(finish), "--checkpoint-every", "100", "--out", str(out), "--resume"]
     run_module("training.train", *args, check=True)
-    assert load_checkpoint(out)["step"] == finish
+    assert load_checkpoint(out).step == finish
 
 
 @pytest.mark.parametrize(
@@ -141,7 +141,7 @@ def test_short_run_beats_a_random_policy_by_a_clear_margin(tmp_path):
     env = make_env("InvertedPendulum-v5", seed=0)
     random_return = np.mean([e.ret for e in run_episodes(env, lambda o: env.action_space.sample(), 20, seed=100_000)])
     for protocol in ("standard", "one_step"):
-        trained = float(final[f"{protocol}_return_mean"])
+        trained = float(final[f"eval/{protocol}_return_mean"])
         assert trained > 3 * random_return + 20, (protocol, trained, random_return)
 
 
@@ -164,12 +164,12 @@ def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
         run.mkdir()
         config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
         (run / "config.json").write_text(json.dumps(config))
-        shifted = [dict(r, standard_return_mean=str(float(r["standard_return_mean"]) + shift)) for r in rows]
+        shifted = [r | {"eval/standard_return_mean": str(float(r["eval/standard_return_mean"]) + shift)} for r in rows]
         with open(run / "metrics.csv", "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(shifted)
-        finals.append(float(shifted[-1]["standard_return_mean"]))
+        finals.append(float(shifted[-1]["eval/standard_return_mean"]))
     proc = run_module("training.plot", str(tmp_path / "run-s0"), str(tmp_path / "run-s1"), "--table", check=True)
     row = next(line for line in proc.stdout.splitlines() if "TRFP" in line)
     assert f"| 2 | {int(rows[-1]['step']):,} | {np.mean(finals):.1f} +- {np.std(finals):.1f} |" in row
@@ -232,7 +232,9 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
 
 
 def test_throughput_bench_and_update_profile_print_their_figures():
-    proc = run_module("training.bench", "--updates", "3", "--steps", "3", "--warmup", "1", "--threads", "1", "--json")
+    proc = run_module(
+        "tools.train_bench", "--updates", "3", "--steps", "3", "--warmup", "1", "--threads", "1", "--json"
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     for algo in ("trfp", "sac"):
@@ -244,6 +246,6 @@ def test_throughput_bench_and_update_profile_print_their_figures():
     # The case from the shipped model's trained weights (where subnormals appear) runs by default.
     assert result["subnormals_flushed"] is True
     assert result["trained_weights"].endswith("Hopper-v5") and result["trfp_trained"]["updates_per_s"] > 0
-    profile = run_module("training.profile_update", "--threads", "1", "--rows", "3")
+    profile = run_module("tools.profile_update", "--threads", "1", "--rows", "3")
     assert profile.returncode == 0, profile.stderr
     assert "aten::" in profile.stdout and "GFLOP/s on 2.20 GFLOP" in profile.stdout

@@ -34,6 +34,11 @@ def build_actors(config: TrainConfig, obs_dim: int, act_dim: int) -> tuple[FlowA
     return actor, FlowActor(obs_dim, act_dim, tuple(config.hidden_sizes), sigma_head=False)
 
 
+def build_critic(config: TrainConfig, obs_dim: int, act_dim: int) -> TwinCritic:
+    """The twin critics of a config."""
+    return TwinCritic(obs_dim, act_dim, config.critic_sizes)
+
+
 def build_sampler(config: TrainConfig) -> SamplerSpec:
     """The card's sampler section of a config (training K, L, solver, N, prefix network)."""
     return SamplerSpec(
@@ -72,7 +77,7 @@ class TRFPAgent:
         self.actor = actor.to(device)
         self.ode_actor = None if ode_actor is None else ode_actor.to(device)
         self.fields = VelocityFields(self.ode_actor or self.actor, self.actor)
-        self.critic = TwinCritic(obs_dim, self.act_dim, config.critic_sizes).to(device)
+        self.critic = build_critic(config, obs_dim, self.act_dim).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(np.log(config.init_alpha), dtype=torch.float32, device=device)
         self.log_alpha.requires_grad_(True)
@@ -181,12 +186,13 @@ class TRFPAgent:
             self.ode_opt.step()
 
         # Temperature (line 12).
-        alpha_loss = losses.alpha_loss(self.log_alpha, log_prob, self.target_entropy)
+        alpha_loss, alpha_metrics = losses.alpha_loss(self.log_alpha, log_prob, self.target_entropy)
+        metrics.update(alpha_metrics)
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.alpha_opt.step()
 
-        metrics.update(alpha=self.alpha.detach(), log_prob=log_prob.detach().mean())
+        metrics.update({"train/alpha": self.alpha.detach(), "train/log_prob": log_prob.detach().mean()})
         return metrics
 
     def actor_loss(
@@ -197,27 +203,26 @@ class TRFPAgent:
         Returns the total loss, the surrogate log-likelihood of the sampled actions (for
         alpha) and metrics.
         """
-        rl_loss, fm_loss, log_prob = self.actor_loss_terms(obs, u0, u_cut)
-        metrics = {"actor_loss": rl_loss.detach()}
+        (rl_loss, metrics), fm, log_prob = self.actor_loss_terms(obs, u0, u_cut)
         total = rl_loss
-        if fm_loss is not None:
+        if fm is not None:
+            fm_loss, fm_metrics = fm
             total = total + self.config.fm_weight * fm_loss
-            metrics["fm_loss"] = fm_loss.detach()
+            metrics = metrics | fm_metrics
         return total, log_prob, metrics
 
     def actor_loss_terms(
         self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
-        """L_trunc (Eq. trunc_obj) and L_fm (Eq. lfm, None when straightening is off), unweighted.
-
-        Also returns the surrogate log-likelihood of the sampled actions.
+    ) -> tuple[tuple[torch.Tensor, dict], tuple[torch.Tensor, dict] | None, torch.Tensor]:
+        """L_trunc (Eq. trunc_obj) and L_fm (Eq. lfm, None when straightening is off), unweighted,
+        each as ``(loss, metrics)``; also the surrogate log-likelihood of the sampled actions.
         """
         cfg = self.config
         u_cut = u_cut.detach()  # truncated gradient: nothing flows into the prefix (Sec. 4.3)
         action, log_prob, _, first_velocity = self._sample(obs, u_cut, u0)
-        rl_loss = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(obs, action, detach=True))
+        rl = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(obs, action, detach=True))
         if not (cfg.straightening and cfg.fm_weight > 0):
-            return rl_loss, None, log_prob
+            return rl, None, log_prob
         with torch.no_grad():
             # Noise-free rollout from the same u0: the prefix (shared) and the tail with
             # eps = 0, whose first step has the velocity the stochastic tail just used.
@@ -225,8 +230,7 @@ class TRFPAgent:
             u_target = u_cut + (first.t1 - first.t0) * first_velocity
             u_target = integrate(self.fields, obs, u_target, self.tail_plan[1:])
         t = torch.rand(obs.shape[0], 1, device=self.device) * self.prefix_end
-        fm_loss = losses.straightening_loss(self.fields.ode, obs, u0, u_target, t)
-        return rl_loss, fm_loss, log_prob
+        return rl, losses.straightening_loss(self.fields.ode, obs, u0, u_target, t), log_prob
 
     def state_dict(self) -> dict:
         """Everything needed to continue training (networks, optimizers, alpha)."""

@@ -6,7 +6,7 @@ Same 3x256 Mish actor and critics, batch 256, learning rates 3e-4, buffer 1e6,
 gamma 0.99, tau 0.005, one update per env step, automatic temperature toward -dim(A),
 the same random steps before learning, and the same evaluation episodes (seeds) as
 ``training.train``. SAC acts with its deterministic (mean) action at evaluation.
-Writes ``metrics.csv`` (``step``, ``return_mean``, ...), ``config.json`` and ``sac.zip``.
+Writes ``metrics.csv`` (``step``, ``eval/return_mean``, ...), ``config.json`` and ``sac.zip``.
 """
 
 from __future__ import annotations
@@ -22,13 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs import UsageError, make_env, run_episodes
 from training.checkpoint import MetricsCSV, read_metrics
 from training.config import check_flags
-from training.envs import UsageError, make_env, run_episodes
 from training.numerics import flush_subnormals
-from training.train import EVAL_SEED_OFFSET
-
-FIELDS = ("step", "wall_time_s", "env_steps_per_s", "return_mean", "return_std")
+from training.protocols import EVAL_SEED_OFFSET
 
 
 def train_sac(args: argparse.Namespace, command: str) -> dict:
@@ -103,14 +101,14 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
                 returns = np.array([e.ret for e in episodes])
                 row = {
                     "step": step,
-                    "wall_time_s": round(now - started, 1),
-                    "env_steps_per_s": round(sps, 2),
-                    "return_mean": float(returns.mean()),
-                    "return_std": float(returns.std()),
+                    "perf/wall_time_s": round(now - started, 1),
+                    "perf/env_steps_per_s": round(sps, 2),
+                    "eval/return_mean": float(returns.mean()),
+                    "eval/return_std": float(returns.std()),
                 }
                 metrics.write(row)
                 last["result"] = row
-                print(f"step {step}: return {row['return_mean']:.1f} +- {row['return_std']:.1f}", flush=True)
+                print(f"step {step}: return {row['eval/return_mean']:.1f} +- {row['eval/return_std']:.1f}", flush=True)
             return True
 
     model.learn(total_timesteps=args.steps, callback=Evaluate())
@@ -155,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"final: return {result['return_mean']:.1f} +- {result['return_std']:.1f}")
+    print(f"final: return {result['eval/return_mean']:.1f} +- {result['eval/return_std']:.1f}")
     return 0
 
 

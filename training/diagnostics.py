@@ -1,4 +1,5 @@
-"""What the decoupled-prefix question needs to see over training, logged with each evaluation.
+"""What the decoupled-prefix question needs to see over training, logged with each evaluation
+(as ``diag/<name>``):
 
 - ``residual_t0``, ``residual_prefix_end``: the straightening residual
   ``|| v_ode(s, x_t, t) - (u_tg - u0) ||^2`` (Eq. lfm, summed over action dims, batch mean)
@@ -44,7 +45,7 @@ def gradient_alignment(agent, batch: Batch) -> tuple[float, float]:
     with torch.no_grad():
         u0 = torch.randn(batch.obs.shape[0], agent.act_dim, device=agent.device)
         u_cut = integrate(agent.fields, batch.obs, u0, agent.prefix_plan)
-    rl_loss, fm_loss, _ = agent.actor_loss_terms(batch.obs, u0, u_cut)
+    (rl_loss, _), (fm_loss, _), _ = agent.actor_loss_terms(batch.obs, u0, u_cut)
     params = [p for p in agent.actor.parameters() if p.requires_grad]
     rl = torch.autograd.grad(rl_loss, params, retain_graph=True, allow_unused=True)
     fm = torch.autograd.grad(agent.config.fm_weight * fm_loss, params, allow_unused=True)
@@ -109,11 +110,11 @@ def diagnostics(agent, batch: Batch) -> dict[str, float]:
         u_one = integrate(agent.fields, obs, u0, transport_plan(1, agent.sampler, False))
         one_step = squash(u_one, agent.action_scale, agent.action_bias)
         out = {
-            "residual_t0": straightening_residual(agent, obs, u0, u_target, 0.0),
-            "residual_prefix_end": straightening_residual(agent, obs, u0, u_target, agent.prefix_end),
-            "one_step_gap": float((one_step - standard).norm(dim=-1).mean()),
+            "diag/residual_t0": straightening_residual(agent, obs, u0, u_target, 0.0),
+            "diag/residual_prefix_end": straightening_residual(agent, obs, u0, u_target, agent.prefix_end),
+            "diag/one_step_gap": float((one_step - standard).norm(dim=-1).mean()),
         }
     if not agent.fields.separate and agent.config.straightening and agent.config.fm_weight > 0:
-        out["rl_fm_grad_ratio"], out["rl_fm_grad_cosine"] = gradient_alignment(agent, batch)
-    out["surrogate_log_prob"], out["mc_log_prob"] = action_log_densities(agent, obs[:MC_STATES])
+        out["diag/rl_fm_grad_ratio"], out["diag/rl_fm_grad_cosine"] = gradient_alignment(agent, batch)
+    out["diag/surrogate_log_prob"], out["diag/mc_log_prob"] = action_log_densities(agent, obs[:MC_STATES])
     return out

@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import UsageError, make_env, run_episodes
 from model_format import ModelFolderError
 from training.config import check_flags
-from training.envs import UsageError, make_env, run_episodes
-from training.train import EVAL_SEED_OFFSET
+from training.protocols import EVAL_SEED_OFFSET
 
 
 def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:
     """Return mean/std per (K, N), each over the same ``episodes`` seeds."""
-    from service.policy import OnnxPolicy
+    from model_format.runtime import OnnxPolicy
 
     policy = OnnxPolicy(folder)
     env = make_env(policy.card.env_id)

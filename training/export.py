@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs import UsageError
 from model_format import (
     ACTOR_FILE,
     CRITIC_FILE,
@@ -30,10 +31,9 @@ from model_format import (
     transport_plan,
     write_model_folder,
 )
-from training.agent import build_actors, build_sampler
-from training.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint, load_config
+from training.agent import build_actors, build_critic, build_sampler
+from training.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, Checkpoint, load_checkpoint, load_config
 from training.config import TrainConfig
-from training.envs import UsageError
 from training.flow import score_candidates
 from training.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
 from training.onnx_graphs import actor_model, critic_model, policy_model, prefix_actor_model
@@ -42,7 +42,7 @@ PARITY_TOLERANCE = 1e-5
 TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
 
 
-def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig, dict]:
+def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig, Checkpoint]:
     """Config and checkpoint of a run folder, refusing anything unfit to export."""
     if not (run_dir / CONFIG_FILE).exists() or not (run_dir / CHECKPOINT_FILE).exists():
         raise UsageError(f"{run_dir} is not a run folder with {CONFIG_FILE} and {CHECKPOINT_FILE}")
@@ -52,50 +52,50 @@ def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig
     except Exception as exc:  # a corrupt file: say which, never a traceback
         raise UsageError(f"{run_dir}: cannot read the run ({type(exc).__name__}: {exc})") from None
     try:
-        same = TrainConfig.from_dict(state.get("config", {})) == config  # defaults fill keys added later
+        same = TrainConfig.from_dict(state.config) == config  # defaults fill keys added later
     except (TypeError, ValueError):
         same = False
     if not same:
         raise UsageError(f"{run_dir}: {CHECKPOINT_FILE} was written with another config than {CONFIG_FILE}")
-    if not state.get("finished") and not allow_unfinished:
+    if not state.finished and not allow_unfinished:
         raise UsageError(
-            f"{run_dir}: the checkpoint is unfinished (step {state.get('step')} of {config.steps}); "
+            f"{run_dir}: the checkpoint is unfinished (step {state.step} of {config.steps}); "
             "finish the run with --resume, or pass --allow-unfinished"
         )
     return config, state
 
 
-def build_card(name: str, config: TrainConfig, state: dict) -> ModelCard:
+def build_card(name: str, config: TrainConfig, state: Checkpoint) -> ModelCard:
     """The model card of a run (file hashes are filled in when written)."""
     return ModelCard(
         name=name,
         env_id=config.env,
-        obs_dim=state["obs_dim"],
-        act_dim=len(state["action_low"]),
-        action=ActionSpec(low=state["action_low"], high=state["action_high"]),
+        obs_dim=state.obs_dim,
+        act_dim=len(state.action_low),
+        action=ActionSpec(low=state.action_low, high=state.action_high),
         time_encoding=TimeEncoding(frequencies=list(TIME_FREQUENCIES)),
         sampler=build_sampler(config),
         training=TrainingInfo(
-            env_steps=state["step"],
+            env_steps=state.step,
             seed=config.seed,
-            finished=bool(state["finished"]),
-            command=state.get("command", ""),
-            wall_time_s=round(float(state["wall_time_s"]), 1),
+            finished=bool(state.finished),
+            command=state.command,
+            wall_time_s=round(float(state.wall_time_s), 1),
             config=config.to_dict(),
         ),
-        eval={k: EvalResult(**v) for k, v in state.get("last_eval", {}).items()},
+        eval={k: EvalResult(**v) for k, v in state.last_eval.items()},
     )
 
 
-def build_networks(config: TrainConfig, state: dict) -> tuple[VelocityFields, TwinCritic]:
+def build_networks(config: TrainConfig, state: Checkpoint) -> tuple[VelocityFields, TwinCritic]:
     """The velocity fields (v_ode, v_sde) and critics of a checkpoint, in eval mode on the CPU."""
-    obs_dim, act_dim = state["obs_dim"], len(state["action_low"])
+    obs_dim, act_dim = state.obs_dim, len(state.action_low)
     actor, ode_actor = build_actors(config, obs_dim, act_dim)
-    critic = TwinCritic(obs_dim, act_dim, config.critic_sizes)
-    actor.load_state_dict(state["agent"]["actor"])
-    critic.load_state_dict(state["agent"]["critic"])
+    critic = build_critic(config, obs_dim, act_dim)
+    actor.load_state_dict(state.agent["actor"])
+    critic.load_state_dict(state.agent["critic"])
     if ode_actor is not None:
-        ode_actor.load_state_dict(state["agent"]["ode_actor"])
+        ode_actor.load_state_dict(state.agent["ode_actor"])
     return VelocityFields((ode_actor or actor).eval(), actor.eval()), critic.eval()
 
 

@@ -1,4 +1,8 @@
-"""The TRFP losses, one small function each (paper Eqs. critic_loss, trunc_obj, lfm, alpha_loss)."""
+"""The TRFP losses, one small function each (paper Eqs. critic_loss, trunc_obj, lfm, alpha_loss).
+
+Each returns ``(loss, metrics)``: the metrics are detached scalars under namespaced names
+(``losses/...``, ``train/...``) that the trainer logs as they are.
+"""
 
 from __future__ import annotations
 
@@ -31,17 +35,20 @@ def critic_loss(
     """Sum over the twin critics of the mean squared soft Bellman residual (Eq. critic_loss)."""
     q = critic(obs, action)
     loss = (q - target.detach()).pow(2).mean(dim=1).sum()
-    return loss, {"critic_loss": loss.detach(), "q_mean": q.detach().mean()}
+    return loss, {"losses/critic": loss.detach(), "train/q_mean": q.detach().mean()}
 
 
-def truncated_actor_loss(alpha: torch.Tensor, log_prob: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+def truncated_actor_loss(
+    alpha: torch.Tensor, log_prob: torch.Tensor, q: torch.Tensor
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_trunc = E[alpha log pi~ - Q(s, a)] (Eq. trunc_obj).
 
     ``q`` is [2, B] from critics used as constants; the minimum of the twins is taken.
     The caller supplies ``log_prob`` and actions computed from a detached prefix state,
     so gradients reach only the tail (Sec. 4.3).
     """
-    return (alpha.detach() * log_prob - q.min(dim=0).values).mean()
+    loss = (alpha.detach() * log_prob - q.min(dim=0).values).mean()
+    return loss, {"losses/actor": loss.detach()}
 
 
 def straightening_loss(
@@ -50,7 +57,7 @@ def straightening_loss(
     u0: torch.Tensor,
     u_target: torch.Tensor,
     t: torch.Tensor,
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_fm = E || v(s, x_t, t) - (u_tg - u0) ||^2, x_t = t u_tg + (1 - t) u0 (Eq. lfm).
 
     ``u_target`` is the noise-free rollout from the same ``u0`` and is a constant here;
@@ -60,13 +67,17 @@ def straightening_loss(
     u_target = u_target.detach()
     x_t = t * u_target + (1.0 - t) * u0
     velocity, _ = actor(obs, x_t, t)
-    return (velocity - (u_target - u0)).pow(2).sum(-1).mean()
+    loss = (velocity - (u_target - u0)).pow(2).sum(-1).mean()
+    return loss, {"losses/fm": loss.detach()}
 
 
-def alpha_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
+def alpha_loss(
+    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_alpha = E[-alpha (log pi~ + H_target)] (Eq. alpha_loss), alpha = exp(log_alpha).
 
     When the entropy -log pi~ is below the target, the bracket is positive and a
     gradient step raises alpha.
     """
-    return -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+    loss = -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+    return loss, {"losses/alpha": loss.detach()}

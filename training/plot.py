@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from training.checkpoint import CONFIG_FILE, METRICS_FILE, read_metrics
-from training.train import PROTOCOLS
+from training.protocols import PROTOCOLS
 
 
 def _label(run: Path) -> str:
@@ -30,6 +30,10 @@ def _label(run: Path) -> str:
     if "algorithm" in config:  # a baseline run
         return f"{config['env']} SAC"
     extras = []
+    if config.get("prefix_network", "shared") == "separate":
+        extras.append("separate prefix")
+    if not config.get("surrogate_u0", True):
+        extras.append("no log N(u0)")
     if not config.get("straightening", True):
         extras.append("no straightening")
     if config.get("tail_steps", 1) == 0:
@@ -47,10 +51,11 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
         rows = read_metrics(folder)
         if not rows:
             raise ValueError(f"{folder} has no {METRICS_FILE}")
-        curve = {"step": np.array([int(r["step"]) for r in rows]), "baseline": "return_mean" in rows[0]}
+        curve = {"step": np.array([int(r["step"]) for r in rows]), "baseline": "eval/return_mean" in rows[0]}
         for protocol in PROTOCOLS:
             # A baseline run (training.baselines) has one protocol: drawn in both panels.
-            column = f"{protocol}_return_mean" if f"{protocol}_return_mean" in rows[0] else "return_mean"
+            column = f"eval/{protocol}_return_mean"
+            column = column if column in rows[0] else "eval/return_mean"
             curve[protocol] = np.array([float(r[column]) for r in rows])
         groups[_label(folder)].append(curve)
     return groups

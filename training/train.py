@@ -22,11 +22,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from envs import UsageError, make_env, run_episodes
 from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
 from training.checkpoint import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
+    Checkpoint,
+    CheckpointError,
     MetricsCSV,
     load_checkpoint,
     load_config,
@@ -36,33 +39,15 @@ from training.checkpoint import (
 )
 from training.config import TrainConfig, add_config_arguments, config_differences, config_from_args
 from training.diagnostics import diagnostics
-from training.envs import UsageError, make_env, run_episodes
 from training.numerics import flush_subnormals
-
-CHECKPOINT_FORMAT = 1
-# Evaluation protocols of the paper (Sec. 4.5): tail dropped, Q-guided selection.
-PROTOCOLS = ("standard", "one_step")
-METRIC_FIELDS = (
-    "step", "wall_time_s", "env_steps_per_s", "updates_per_s", "episodes", "train_return",
-    "standard_return_mean", "standard_return_std", "one_step_return_mean", "one_step_return_std",
-    "critic_loss", "actor_loss", "fm_loss", "alpha", "log_prob", "q_mean",
-    # training.diagnostics, on a replay batch at each evaluation
-    "residual_t0", "residual_prefix_end", "one_step_gap", "rl_fm_grad_ratio", "rl_fm_grad_cosine",
-    "surrogate_log_prob", "mc_log_prob",
-)  # fmt: skip
-EVAL_SEED_OFFSET = 100_000
-
-
-def protocol_steps(config: TrainConfig, protocol: str) -> int:
-    """K of an evaluation protocol: the training K (standard) or 1 (one-step)."""
-    return config.flow_steps if protocol == "standard" else 1
+from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 
 
 def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
     """Both protocols on the same episode seeds; returns per-protocol statistics."""
     results = {}
     for protocol in PROTOCOLS:
-        n_steps = protocol_steps(config, protocol)
+        n_steps = protocol_steps(config.flow_steps, protocol)
         episodes = run_episodes(
             env,
             lambda obs, k=n_steps: agent.act(obs, k, config.eval_candidates),
@@ -107,151 +92,192 @@ def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> bool:
     return True
 
 
-def train(config: TrainConfig, out: Path, resume: bool = False, command: str = "") -> dict:
-    """Run (or continue) training; returns the final evaluation."""
-    config.validate()
-    resuming = prepare_run_dir(out, config, resume)
-    device = resolve_device(config.device)
-    flush_subnormals()  # before torch starts its worker threads (training.numerics)
-    if config.threads:
-        torch.set_num_threads(config.threads)
+class StopRequest:
+    """Set by SIGINT or SIGTERM while installed; the loop then stops and checkpoints."""
 
-    env = make_env(config.env, seed=config.seed)
-    eval_env = make_env(config.env)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    torch.manual_seed(config.seed)
-    agent = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, device)
-    buffer = ReplayBuffer(min(config.buffer_size, config.steps), obs_dim, act_dim, device)
+    def __init__(self) -> None:
+        self.signal = 0
+        self._previous: dict = {}
 
-    start_step, wall_offset, episodes, last_eval = 0, 0.0, 0, {}
-    out.mkdir(parents=True, exist_ok=True)
-    if resuming:
-        state = load_checkpoint(out, map_location=device)
-        agent.load_state_dict(state["agent"])
-        buffer.load_state_dict(state["buffer"])
-        torch.set_rng_state(state["torch_rng"].cpu())  # map_location may have moved it
-        start_step, wall_offset = state["step"], state["wall_time_s"]
-        episodes, last_eval = state["episodes"], state["last_eval"]
-        command = state.get("command", command)
-        truncate_metrics(out, start_step)
-    save_config(out, config)
+    def __enter__(self) -> StopRequest:
+        self._previous = {s: signal.signal(s, self._request) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
 
-    from torch.utils.tensorboard import SummaryWriter  # imported late: slow to import
+    def __exit__(self, *_exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
 
-    writer = SummaryWriter(str(out / "tb"), purge_step=start_step if resuming else None)
-    metrics_csv = MetricsCSV(out)
-    recent_returns: collections.deque[float] = collections.deque(maxlen=10)
+    def _request(self, signum, _frame) -> None:
+        self.signal = signum
 
-    stop = {"signal": 0}
 
-    def request_stop(signum, _frame):
-        stop["signal"] = signum
+class TrainingRun:
+    """One run folder being trained: set up (or restored), stepped, evaluated, checkpointed.
 
-    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    ``run()`` is the loop of Algorithm 1: an env step with the stochastic sampler, then
+    ``updates_per_step`` updates; every ``eval_every`` steps both evaluation protocols and
+    one metrics row; a checkpoint every ``checkpoint_every`` steps and at every exit.
+    """
 
-    def checkpoint(step: int, finished: bool) -> None:
+    def __init__(self, config: TrainConfig, out: Path, resume: bool = False, command: str = ""):
+        config.validate()
+        self.config, self.out, self.command = config, out, command
+        self.resuming = prepare_run_dir(out, config, resume)
+        self.device = resolve_device(config.device)
+        flush_subnormals()  # before torch starts its worker threads (training.numerics)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.env = make_env(config.env, seed=config.seed)
+        self.eval_env = make_env(config.env)
+        obs_dim, act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
+        torch.manual_seed(config.seed)
+        self.agent = TRFPAgent(config, obs_dim, self.env.action_space.low, self.env.action_space.high, self.device)
+        self.buffer = ReplayBuffer(min(config.buffer_size, config.steps), obs_dim, act_dim, self.device)
+        self.step, self.wall_offset, self.episodes, self.last_eval = 0, 0.0, 0, {}
+        self.updates, self.latest = 0, {}
+        self.recent_returns: collections.deque[float] = collections.deque(maxlen=10)
+
+    def restore(self) -> None:
+        """Continue from ``checkpoint.pt``: networks, optimizers, buffer, RNG and counters."""
+        try:
+            state = load_checkpoint(self.out, map_location=self.device)
+        except CheckpointError as exc:
+            raise UsageError(str(exc)) from None
+        self.agent.load_state_dict(state.agent)
+        self.buffer.load_state_dict(state.buffer)
+        torch.set_rng_state(state.torch_rng.cpu())  # map_location may have moved it
+        self.step, self.wall_offset = state.step, state.wall_time_s
+        self.episodes, self.last_eval = state.episodes, state.last_eval
+        self.command = state.command or self.command
+        truncate_metrics(self.out, self.step)
+
+    def checkpoint(self, finished: bool) -> None:
+        """Write ``checkpoint.pt`` (atomically)."""
+        space = self.env.action_space
         save_checkpoint(
-            out,
-            {
-                "format": CHECKPOINT_FORMAT,
-                "config": config.to_dict(),
-                "step": step,
-                "finished": finished,
-                "wall_time_s": wall_offset + time.perf_counter() - started,
-                "episodes": episodes,
-                "last_eval": last_eval,
-                "command": command,
-                "obs_dim": obs_dim,
-                "action_low": env.action_space.low.tolist(),
-                "action_high": env.action_space.high.tolist(),
-                "agent": agent.state_dict(),
-                "buffer": buffer.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-            },
+            self.out,
+            Checkpoint(
+                config=self.config.to_dict(),
+                step=self.step,
+                finished=finished,
+                wall_time_s=self.wall_offset + time.perf_counter() - self.started,
+                episodes=self.episodes,
+                last_eval=self.last_eval,
+                command=self.command,
+                obs_dim=self.env.observation_space.shape[0],
+                action_low=space.low.tolist(),
+                action_high=space.high.tolist(),
+                agent=self.agent.state_dict(),
+                buffer=self.buffer.state_dict(),
+                torch_rng=torch.get_rng_state(),
+            ),
         )
 
-    # A resumed run starts a fresh episode, seeded by the step it resumes at.
-    obs, _ = env.reset(seed=config.seed + start_step)
-    if resuming:
-        env.action_space.seed(config.seed + start_step)
-    episode_return, updates, latest = 0.0, 0, {}
-    started = time.perf_counter()
-    window = (start_step, 0, started)  # (step, updates, time) at the last report
-    step = start_step
-    bar = tqdm(
-        total=config.steps, initial=start_step, desc=config.env, unit="step", dynamic_ncols=True, mininterval=1.0
-    )
-    try:
-        while step < config.steps and not stop["signal"]:
-            if step < config.learning_starts:
-                action = env.action_space.sample()
-            else:
-                action = agent.explore(obs)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            buffer.add(obs, action, reward, next_obs, terminated)
-            episode_return += float(reward)
-            obs = next_obs
-            if terminated or truncated:
-                recent_returns.append(episode_return)
-                episodes += 1
-                episode_return = 0.0
-                obs, _ = env.reset()
-            step += 1
-            bar.update(1)
+    def env_step(self) -> None:
+        """One env step: random actions before ``learning_starts``, then the hybrid sampler."""
+        if self.step < self.config.learning_starts:
+            action = self.env.action_space.sample()
+        else:
+            action = self.agent.explore(self.obs)
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        self.buffer.add(self.obs, action, reward, next_obs, terminated)
+        self.episode_return += float(reward)
+        self.obs = next_obs
+        if terminated or truncated:
+            self.recent_returns.append(self.episode_return)
+            self.episodes += 1
+            self.episode_return = 0.0
+            self.obs, _ = self.env.reset()
+        self.step += 1
 
-            if step > config.learning_starts:
-                for _ in range(config.updates_per_step):
-                    latest = agent.update(buffer.sample(config.batch_size))
-                    updates += 1
+    def update(self) -> None:
+        """``updates_per_step`` updates once learning has started; keeps the last metrics."""
+        if self.step > self.config.learning_starts:
+            for _ in range(self.config.updates_per_step):
+                self.latest = self.agent.update(self.buffer.sample(self.config.batch_size))
+                self.updates += 1
 
-            if step % config.eval_every == 0 or step == config.steps:
-                now = time.perf_counter()
-                sps = (step - window[0]) / max(now - window[2], 1e-9)
-                ups = (updates - window[1]) / max(now - window[2], 1e-9)
-                window = (step, updates, now)
-                last_eval = evaluate(agent, eval_env, config)
-                row = {
-                    "step": step,
-                    "wall_time_s": round(wall_offset + now - started, 1),
-                    "env_steps_per_s": round(sps, 2),
-                    "updates_per_s": round(ups, 2),
-                    "episodes": episodes,
-                    "train_return": float(np.mean(recent_returns)) if recent_returns else "",
-                }
-                for protocol, result in last_eval.items():
-                    row[f"{protocol}_return_mean"] = result["return_mean"]
-                    row[f"{protocol}_return_std"] = result["return_std"]
-                row.update({k: float(v) for k, v in latest.items()})
-                if buffer.size >= config.batch_size:
-                    # On a forked RNG: the diagnostics leave the training's random stream alone.
-                    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-                        row.update(diagnostics(agent, buffer.sample(config.batch_size)))
-                metrics_csv.write({k: row.get(k, "") for k in METRIC_FIELDS})
-                for key, value in row.items():
-                    if key != "step" and value != "":
-                        writer.add_scalar(key, float(value), step)
-                writer.flush()
-                bar.set_postfix(
-                    sps=f"{sps:.1f}",
-                    ups=f"{ups:.1f}",
-                    standard=f"{last_eval['standard']['return_mean']:.1f}",
-                    one_step=f"{last_eval['one_step']['return_mean']:.1f}",
-                )
-            if step % config.checkpoint_every == 0 and step < config.steps:
-                checkpoint(step, finished=False)
-    finally:
-        bar.close()
-        finished = step >= config.steps and not stop["signal"]
-        checkpoint(step, finished=finished)
-        writer.close()
-        env.close()
-        eval_env.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if stop["signal"]:
-        print(f"stopped at step {step}; checkpoint saved in {out}; continue with --resume", file=sys.stderr)
-        raise SystemExit(128 + stop["signal"])
-    return last_eval
+    def evaluate_and_log(self) -> dict:
+        """Both protocols, the diagnostics, and one metrics row (CSV and TensorBoard)."""
+        now = time.perf_counter()
+        window_s = max(now - self.window[2], 1e-9)
+        row = {
+            "step": self.step,
+            "perf/wall_time_s": round(self.wall_offset + now - self.started, 1),
+            "perf/env_steps_per_s": round((self.step - self.window[0]) / window_s, 2),
+            "perf/updates_per_s": round((self.updates - self.window[1]) / window_s, 2),
+            "train/episodes": self.episodes,
+        }
+        self.window = (self.step, self.updates, now)
+        if self.recent_returns:
+            row["train/return"] = float(np.mean(self.recent_returns))
+        self.last_eval = evaluate(self.agent, self.eval_env, self.config)
+        for protocol, result in self.last_eval.items():
+            row[f"eval/{protocol}_return_mean"] = result["return_mean"]
+            row[f"eval/{protocol}_return_std"] = result["return_std"]
+        row.update({k: float(v) for k, v in self.latest.items()})
+        if self.buffer.size >= self.config.batch_size:
+            # On a forked RNG: the diagnostics leave the training's random stream alone.
+            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+                row.update(diagnostics(self.agent, self.buffer.sample(self.config.batch_size)))
+        self.metrics_csv.write(row)
+        for key, value in row.items():
+            if key != "step":
+                self.writer.add_scalar(key, float(value), self.step)
+        self.writer.flush()
+        return row
+
+    def run(self) -> dict:
+        """Train to ``config.steps`` (or a stop signal); returns the last evaluation."""
+        config, out = self.config, self.out
+        out.mkdir(parents=True, exist_ok=True)
+        if self.resuming:
+            self.restore()
+        save_config(out, config)
+        from torch.utils.tensorboard import SummaryWriter  # imported late: slow to import
+
+        self.writer = SummaryWriter(str(out / "tb"), purge_step=self.step if self.resuming else None)
+        self.metrics_csv = MetricsCSV(out)
+        # A resumed run starts a fresh episode, seeded by the step it resumes at.
+        self.obs, _ = self.env.reset(seed=config.seed + self.step)
+        if self.resuming:
+            self.env.action_space.seed(config.seed + self.step)
+        self.episode_return = 0.0
+        self.started = time.perf_counter()
+        self.window = (self.step, 0, self.started)  # (step, updates, time) at the last evaluation
+        bar = tqdm(
+            total=config.steps, initial=self.step, desc=config.env, unit="step", dynamic_ncols=True, mininterval=1.0
+        )
+        with StopRequest() as stop:
+            try:
+                while self.step < config.steps and not stop.signal:
+                    self.env_step()
+                    bar.update(1)
+                    self.update()
+                    if self.step % config.eval_every == 0 or self.step == config.steps:
+                        row = self.evaluate_and_log()
+                        bar.set_postfix(
+                            sps=f"{row['perf/env_steps_per_s']:.1f}",
+                            standard=f"{row['eval/standard_return_mean']:.1f}",
+                            one_step=f"{row['eval/one_step_return_mean']:.1f}",
+                        )
+                    if self.step % config.checkpoint_every == 0 and self.step < config.steps:
+                        self.checkpoint(finished=False)
+            finally:
+                bar.close()
+                self.checkpoint(finished=self.step >= config.steps and not stop.signal)
+                self.writer.close()
+                self.env.close()
+                self.eval_env.close()
+        if stop.signal:
+            print(f"stopped at step {self.step}; checkpoint saved in {out}; continue with --resume", file=sys.stderr)
+            raise SystemExit(128 + stop.signal)
+        return self.last_eval
+
+
+def train(config: TrainConfig, out: Path, resume: bool = False, command: str = "") -> dict:
+    """Run (or continue) training; returns the final evaluation."""
+    return TrainingRun(config, out, resume, command).run()
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,10 +1,10 @@
 """Service latency and throughput against a bare FastAPI echo, side by side.
 
-    python -m service.bench [--model NAME] [--requests 400] [--seconds 5] [--json]
+    python -m tools.serve_bench [--model NAME] [--requests 400] [--seconds 5] [--json]
 
 Starts, on 127.0.0.1, the real service (``uvicorn service.app:app``) and a bare FastAPI
 app whose one endpoint only parses and echoes a payload of the same shape
-(``uvicorn service.bench:echo_app``), and the service with batching off; drives all
+(``uvicorn tools.serve_bench:echo_app``), and the service with batching off; drives all
 three with the same keep-alive httpx client, and reports p50/p99 latency and throughput
 at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4), 8 observations at
 (K=4, N=4) (where batching merges calls) and a batch of 256 observations at (K=1, N=4),
@@ -186,7 +186,7 @@ def _summary(latencies: list[float], wall: float) -> dict:
 
 def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) -> float:
     """ONNX Runtime's own time per call for the same request, in process."""
-    from service.policy import OnnxPolicy
+    from model_format.runtime import OnnxPolicy
     from service.settings import Settings
 
     defaults = Settings.model_fields
@@ -203,7 +203,7 @@ def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) 
 
 def main(argv: list[str] | None = None) -> int:
     """Run every case against both servers and print the comparison."""
-    p = argparse.ArgumentParser(prog="python -m service.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.serve_bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--model-dir", type=Path, default=SHIPPED_MODELS)
     p.add_argument("--model", default=None, help="model to drive (default: Walker2d-v5 if shipped, else the largest)")
     p.add_argument("--requests", type=int, default=400, help="requests per case at concurrency 1")
@@ -250,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     with (
         Server("service.app:app", env) as service,
         Server("service.app:app", env | {"TRFP_BATCHING": "false"}) as unbatched,
-        Server("service.bench:echo_app", env) as bare,
+        Server("tools.serve_bench:echo_app", env) as bare,
     ):
         for name, (body, raw) in cases.items():
             rows = len(body.get("observations") or [1])

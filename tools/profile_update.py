@@ -1,6 +1,6 @@
 """Where one TRFP update spends its time: torch profiler table of 20 updates.
 
-    python -m training.profile_update [--env Hopper-v5] [--threads 2] [--rows 25]
+    python -m tools.profile_update [--env Hopper-v5] [--threads 2] [--rows 25]
 
 Times 100 updates at the paper's sizes on a filled buffer (random transitions), then
 prints torch's profiler table (self CPU time by operator) for 20 more, with the share
@@ -15,11 +15,11 @@ import time
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from envs import make_env
+from tools.train_bench import fill, trfp_update_flops
 from training.agent import TRFPAgent
-from training.bench import fill, trfp_update_flops
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
-from training.envs import make_env
 from training.numerics import flush_subnormals
 
 MATMULS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
@@ -27,7 +27,7 @@ MATMULS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
 
 def main(argv: list[str] | None = None) -> int:
     """Time updates, then profile them."""
-    p = argparse.ArgumentParser(prog="python -m training.profile_update", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.profile_update", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="Hopper-v5")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--rows", type=int, default=25, help="rows of the profiler table")

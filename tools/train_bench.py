@@ -1,6 +1,6 @@
 """Training throughput: TRFP against Stable-Baselines3 SAC, side by side in one run.
 
-    python -m training.bench [--env Hopper-v5] [--json]
+    python -m tools.train_bench [--env Hopper-v5] [--json]
 
 Times, at the paper's sizes (3x256 Mish, batch 256, one update per env step), the TRFP
 update alone and whole training steps (env step + acting + update), then the same for
@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs import make_env
 from model_format import ACTOR_FILE, CRITIC_FILE, load_card
 from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
-from training.envs import make_env
 from training.flow import gradient_cut
 from training.numerics import flush_subnormals
 from training.onnx_graphs import load_onnx_weights
@@ -137,7 +137,7 @@ def bench_sac(env_id: str, updates: int, steps: int, warmup: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Run both benchmarks and print the comparison."""
-    p = argparse.ArgumentParser(prog="python -m training.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.train_bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="Hopper-v5")
     p.add_argument("--updates", type=int, default=200, help="timed updates of each algorithm")
     p.add_argument("--steps", type=int, default=200, help="timed whole training steps of each algorithm")

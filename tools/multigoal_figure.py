@@ -1,6 +1,6 @@
 """Trajectories of TRFP and SAC on MultiGoal-v0 (paper Sec. 5.1), one figure per method.
 
-    python -m training.multigoal_figure --trfp models/MultiGoal-v0 --sac runs/sac-MultiGoal-v0-s0/sac.zip
+    python -m tools.multigoal_figure --trfp models/MultiGoal-v0 --sac runs/sac-MultiGoal-v0-s0/sac.zip
 
 Runs 20 evaluation episodes of each policy (same start seeds), overlays them in
 ``docs/figures/multigoal_<method>.png`` and prints how many episodes reached each goal.
@@ -15,14 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from training.envs import Episode, make_env, run_episodes
-from training.multigoal import BOUND, GOAL_RADIUS, GOALS
-from training.train import EVAL_SEED_OFFSET
+from envs import Episode, make_env, run_episodes
+from envs.multigoal import BOUND, GOAL_RADIUS, GOALS
+from training.protocols import EVAL_SEED_OFFSET
 
 
 def trfp_policy(model_dir: Path, steps: int, candidates: int, seed: int):
     """The exported TRFP model driven through ONNX Runtime (tail dropped)."""
-    from service.policy import OnnxPolicy
+    from model_format.runtime import OnnxPolicy
 
     policy = OnnxPolicy(model_dir)
     rng = np.random.default_rng(seed)
@@ -74,7 +74,7 @@ def goal_counts(episodes: list[Episode]) -> dict[str, int]:
 
 def main(argv: list[str] | None = None) -> int:
     """Draw both figures and print the goal counts as JSON."""
-    p = argparse.ArgumentParser(prog="python -m training.multigoal_figure", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.multigoal_figure", description=__doc__.split("\n\n")[0])
     p.add_argument("--trfp", type=Path, required=True, help="TRFP model folder")
     p.add_argument("--sac", type=Path, default=None, help="SB3 SAC zip")
     p.add_argument("--episodes", type=int, default=20)

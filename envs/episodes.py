@@ -1,0 +1,81 @@
+"""Running episodes: one record and one loop for the trainer's evaluation and the clients."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+
+@dataclass
+class Episode:
+    """What one episode produced."""
+
+    ret: float
+    length: int
+    goal: int = -1  # MultiGoal-v0: index of the goal reached, -1 if none
+    positions: np.ndarray | None = None  # the visited observations, when kept
+
+
+def run_episodes(
+    env: gym.Env,
+    policy: Callable[[np.ndarray], np.ndarray],
+    episodes: int,
+    seed: int,
+    keep_observations: bool = False,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> list[Episode]:
+    """Run ``episodes`` episodes with env seeds ``seed, seed + 1, ...``; ``policy(obs) -> action``."""
+    results = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        visited = [obs]
+        total, length, goal, done = 0.0, 0, -1, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(policy(obs))
+            total += float(reward)
+            length += 1
+            goal = int(info.get("goal", goal))
+            done = terminated or truncated
+            if keep_observations:
+                visited.append(obs)
+        results.append(Episode(total, length, goal, np.array(visited) if keep_observations else None))
+        if on_episode:
+            on_episode(results[-1])
+    return results
+
+
+def run_vector_episodes(
+    envs: gym.vector.VectorEnv,
+    policy: Callable[[np.ndarray], np.ndarray],
+    episodes: int,
+    seed: int,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> list[Episode]:
+    """``episodes`` episodes over the sub-envs, one ``policy(batch) -> actions`` per vector step.
+
+    Each sub-env runs a fixed share of the episodes (as Stable-Baselines3's
+    ``evaluate_policy`` does), so short episodes are not over-counted.
+    """
+    n = envs.num_envs
+    quota = np.array([(episodes + i) // n for i in range(n)])
+    done_count = np.zeros(n, dtype=int)
+    returns, lengths = np.zeros(n), np.zeros(n, dtype=int)
+    results: list[Episode] = []
+    obs, _ = envs.reset(seed=seed)
+    while (done_count < quota).any():
+        obs, reward, terminated, truncated, info = envs.step(policy(obs))
+        returns += reward
+        lengths += 1
+        for i in np.flatnonzero(terminated | truncated):
+            if done_count[i] < quota[i]:
+                final = info.get("final_info", {})  # the finished episode's last info
+                goal = int(final["goal"][i]) if "goal" in final else -1
+                results.append(Episode(float(returns[i]), int(lengths[i]), goal))
+                done_count[i] += 1
+                if on_episode:
+                    on_episode(results[-1])
+            returns[i], lengths[i] = 0.0, 0
+    return results

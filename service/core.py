@@ -1,0 +1,151 @@
+"""The transport-neutral acting core: authenticate, find the model, check the request, act.
+
+Every transport (``/act``, ``/act/raw``, the Open Inference Protocol) is a thin adapter
+that decodes its own body and calls ``ActingCore.act``; refusals are the domain errors of
+``service.errors``, never a transport's own exception types.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from model_format.runtime import Actions, OnnxPolicy
+from service.batching import Batcher, run_policy
+from service.errors import InvalidInput, OverLimit, Unauthenticated, UnknownModel
+from service.middleware import BATCH, NFE
+from service.registry import ModelRegistry
+from service.settings import Settings
+
+RAW_TYPE = "application/octet-stream"
+
+
+@dataclass(frozen=True)
+class Acted:
+    """What one request got: the settings it ran with and the actions."""
+
+    model: str
+    steps: int
+    candidates: int
+    deterministic: bool
+    obs: np.ndarray
+    result: Actions
+
+
+class ActingCore:
+    """The models, the limits and the batcher behind every transport."""
+
+    def __init__(self, settings: Settings, registry: ModelRegistry, batcher: Batcher | None):
+        self.settings, self.registry, self.batcher = settings, registry, batcher
+
+    def authenticate(self, api_key: str | None, authorization: str | None = None) -> None:
+        """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time."""
+        expected = self.settings.api_key
+        if expected is None:
+            return
+        given = api_key or ""
+        if not given and authorization and authorization.lower().startswith("bearer "):
+            given = authorization[7:].strip()
+        if not hmac.compare_digest(given.encode(), expected.get_secret_value().encode()):
+            raise Unauthenticated("missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+
+    def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
+        """The named (or default) model; refused naming the loaded ones otherwise."""
+        registry = self.registry
+        name = name or registry.default
+        if name is None or name not in registry.models:
+            loaded = ", ".join(sorted(registry.models)) or "none"
+            raise UnknownModel(f"unknown model {name!r}; loaded: {loaded}")
+        return name, registry.models[name]
+
+    def sampler_settings(self, policy: OnnxPolicy, steps: int | None, candidates: int | None) -> tuple[int, int]:
+        """Steps and candidates of a request: the card's defaults filled in, limits checked."""
+        steps = steps if steps is not None else policy.card.sampler.steps
+        candidates = candidates if candidates is not None else policy.card.sampler.default_candidates
+        if steps > self.settings.max_steps:
+            raise OverLimit(f"steps must be at most {self.settings.max_steps}, got {steps}", "steps")
+        if candidates > self.settings.max_candidates:
+            raise OverLimit(
+                f"candidates must be at most {self.settings.max_candidates}, got {candidates}", "candidates"
+            )
+        return steps, candidates
+
+    async def act(
+        self,
+        *,
+        model: str | None,
+        steps: int | None,
+        candidates: int | None,
+        deterministic: bool,
+        seed: int | None,
+        observations: Callable[[OnnxPolicy], np.ndarray],
+        api_key: str | None = None,
+        authorization: str | None = None,
+    ) -> Acted:
+        """One request, in order: key, model, sampler settings, observations (decoded by the
+        transport's ``observations(policy)``), then the policy through the batcher."""
+        self.authenticate(api_key, authorization)
+        name, policy = self.find_model(model)
+        steps, candidates = self.sampler_settings(policy, steps, candidates)
+        obs = observations(policy)
+        if self.batcher is not None:
+            result = await self.batcher.act(policy, obs, steps, candidates, deterministic, seed)
+        else:
+            u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
+            result = await run_policy(policy, obs, u0, eps, steps, deterministic)
+        BATCH.observe(obs.shape[0])
+        NFE.observe(result.nfe)
+        return Acted(name, steps, candidates, deterministic, obs, result)
+
+
+def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
+    """Validated float32 observations [B, obs_dim] from lists of numbers; refusals name the row."""
+    if len(rows) > settings.max_batch:
+        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {len(rows)}", field)
+    obs_dim = policy.card.obs_dim
+    for i, row in enumerate(rows):
+        if len(row) != obs_dim:
+            where = field if single else f"{field}.{i}"
+            raise InvalidInput(f"model {policy.name} expects {obs_dim} numbers per observation, got {len(row)}", where)
+    with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused below
+        obs = np.asarray(rows, dtype=np.float32)
+    if not np.isfinite(obs).all():
+        raise InvalidInput("observation values must be finite float32 numbers (|x| < 3.4e38)", field)
+    return obs
+
+
+def raw_observations(policy: OnnxPolicy, settings: Settings, body: bytes, shape_header: str | None) -> np.ndarray:
+    """Observations sent as raw little-endian float32, row-major: [B, obs_dim] float32.
+
+    ``X-Trfp-Shape: B,obs_dim``, when sent, is checked against the model and the body.
+    """
+    obs_dim = policy.card.obs_dim
+    if len(body) % 4:
+        raise InvalidInput(f"{len(body)} bytes are not a whole number of float32 values (4 bytes each)", "body")
+    values = len(body) // 4
+    if shape_header is not None:
+        try:
+            rows, cols = (int(part) for part in shape_header.split(","))
+        except ValueError:
+            raise InvalidInput(f"expected 'B,{obs_dim}' (two integers), got {shape_header!r}", "x-trfp-shape") from None
+        if cols != obs_dim:
+            message = f"model {policy.name} expects {obs_dim} numbers per observation, got {cols}"
+            raise InvalidInput(message, "x-trfp-shape")
+        if rows * cols != values:
+            raise InvalidInput(f"shape {rows},{cols} holds {rows * cols} values, the body {values}", "x-trfp-shape")
+    if values == 0:
+        raise InvalidInput("the body holds no observation", "body")
+    if values % obs_dim:
+        raise InvalidInput(
+            f"{values} float32 values are not whole observations of {obs_dim} (model {policy.name})", "body"
+        )
+    rows = values // obs_dim
+    if rows > settings.max_batch:
+        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {rows}", "body")
+    obs = np.frombuffer(body, dtype="<f4").reshape(rows, obs_dim).astype(np.float32, copy=False)
+    if not np.isfinite(obs).all():
+        raise InvalidInput("observation values must be finite float32 numbers", "body")
+    return obs

@@ -1,0 +1,57 @@
+"""What the service refuses, as domain errors: each transport maps a kind to its own status.
+
+The acting core raises these and knows nothing of HTTP or gRPC; ``HTTP_STATUS`` is the one
+place that maps them to HTTP status codes (``service.app`` installs the handlers).
+"""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """A refused request; ``field`` names the part of the request at fault, if one is."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.message, self.field = message, field
+
+
+class Unauthenticated(ServiceError):
+    """No API key, or the wrong one."""
+
+
+class UnknownModel(ServiceError):
+    """The request names a model that is not loaded."""
+
+
+class InvalidInput(ServiceError):
+    """A malformed or out-of-range part of the request."""
+
+
+class OverLimit(ServiceError):
+    """A request larger than a configured limit allows."""
+
+
+class UnsupportedMediaType(ServiceError):
+    """A body in another encoding than the route reads."""
+
+
+HTTP_STATUS: dict[type[ServiceError], int] = {
+    Unauthenticated: 401,
+    UnknownModel: 404,
+    UnsupportedMediaType: 415,
+    InvalidInput: 422,
+    OverLimit: 422,
+}
+
+
+def http_status(exc: ServiceError) -> int:
+    """The HTTP status code of a domain error."""
+    return next(code for kind, code in HTTP_STATUS.items() if isinstance(exc, kind))
+
+
+def error_body(exc: ServiceError) -> dict:
+    """The JSON body of every refusal: ``error`` says what is wrong; ``detail`` names the field."""
+    if exc.field is None:
+        return {"error": exc.message, "detail": []}
+    detail = {"loc": ["body", exc.field], "field": exc.field, "msg": exc.message, "type": "value_error"}
+    return {"error": f"{exc.field}: {exc.message}", "detail": [detail]}

@@ -1,0 +1,112 @@
+"""``POST /act`` (JSON) and ``POST /act/raw`` (float32 bodies): thin adapters over the core."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import Response
+
+from service.core import RAW_TYPE, ActingCore, observation_batch, raw_observations
+from service.errors import UnsupportedMediaType
+from service.schemas import ActRequest, ActResponse, ErrorBody
+
+router = APIRouter(tags=["act"])
+
+
+def _core(request: Request) -> ActingCore:
+    return request.app.state.core
+
+
+# /act first: routes are matched in order, and it is the hot one.
+@router.post("/act", response_model=ActResponse, responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}})
+async def act(request: Request, body: ActRequest) -> Response:
+    """Sample actions for one observation or a batch."""
+    # The hot path: no dependencies to solve and no second validation of the reply
+    # (FastAPI would re-validate a returned model); pydantic's Rust core writes the JSON.
+    core = _core(request)
+    single = body.observation is not None
+    field = "observation" if single else "observations"
+    rows = [body.observation] if single else body.observations
+    done = await core.act(
+        model=body.model,
+        steps=body.steps,
+        candidates=body.candidates,
+        deterministic=body.deterministic,
+        seed=body.seed,
+        observations=lambda policy: observation_batch(policy, core.settings, rows, field, single),
+        api_key=request.headers.get("x-api-key"),
+        authorization=request.headers.get("authorization"),
+    )
+    result = done.result
+    common = dict(
+        model=done.model, steps=done.steps, candidates=done.candidates, deterministic=done.deterministic, nfe=result.nfe
+    )
+    if single:
+        reply = ActResponse.model_construct(
+            **common, action=result.actions[0].tolist(), q_value=float(result.q_values[0])
+        )
+    else:
+        reply = ActResponse.model_construct(
+            **common, actions=result.actions.tolist(), q_values=result.q_values.tolist()
+        )
+    return Response(reply.model_dump_json(exclude_none=True), media_type="application/json")
+
+
+@router.post(
+    "/act/raw",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {RAW_TYPE: {}},
+            "description": "actions [B, act_dim] then q_values [B], little-endian float32; "
+            "headers X-Trfp-Shape (B,act_dim), X-Trfp-Model, X-Trfp-Steps, X-Trfp-Candidates, X-Trfp-Nfe",
+        },
+        404: {"model": ErrorBody},
+        401: {"model": ErrorBody},
+        415: {"model": ErrorBody},
+    },
+    openapi_extra={"requestBody": {"content": {RAW_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
+)
+async def act_raw(
+    request: Request,
+    model: str | None = Query(None, description="model name (default: the service's default model)"),
+    steps: int | None = Query(None, ge=1, description="K transport steps (default: the model's K)"),
+    candidates: int | None = Query(None, ge=1, description="N candidates (default: the model's)"),
+    deterministic: bool = Query(True, description="false: the full hybrid sampler"),
+    seed: int | None = Query(None, ge=0, le=2**63 - 1, description="row i of the batch uses seed + i"),
+) -> Response:
+    """``/act`` for high-rate clients: the body is raw little-endian float32 observations
+    ([B, obs_dim], row-major; ``X-Trfp-Shape: B,obs_dim`` optional), the options are query
+    parameters, and the reply is raw float32 too. Errors answer JSON, as on ``/act``."""
+    core = _core(request)
+    body = None
+
+    def decode(policy):
+        content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if content_type != RAW_TYPE:
+            raise UnsupportedMediaType(
+                f"send the observations as {RAW_TYPE} (little-endian float32), got {content_type!r}"
+            )
+        return raw_observations(policy, core.settings, body, request.headers.get("x-trfp-shape"))
+
+    core.authenticate(request.headers.get("x-api-key"), request.headers.get("authorization"))
+    body = await request.body()
+    done = await core.act(
+        model=model,
+        steps=steps,
+        candidates=candidates,
+        deterministic=deterministic,
+        seed=seed,
+        observations=decode,
+        api_key=request.headers.get("x-api-key"),
+        authorization=request.headers.get("authorization"),
+    )
+    result = done.result
+    payload = result.actions.astype("<f4", copy=False).tobytes() + result.q_values.astype("<f4", copy=False).tobytes()
+    headers = {
+        "x-trfp-shape": f"{done.obs.shape[0]},{result.actions.shape[1]}",
+        "x-trfp-model": done.model,
+        "x-trfp-steps": str(done.steps),
+        "x-trfp-candidates": str(done.candidates),
+        "x-trfp-nfe": str(result.nfe),
+    }
+    return Response(payload, media_type=RAW_TYPE, headers=headers)

@@ -1,0 +1,33 @@
+"""Liveness, readiness and Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service.middleware import REGISTRY
+from service.schemas import ErrorBody
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+def healthz() -> dict:
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz", responses={503: {"model": ErrorBody}})
+def readyz(request: Request):
+    """Readiness: at least one model is loaded."""
+    registry = request.app.state.core.registry
+    if not registry.models:
+        return JSONResponse(status_code=503, content={"error": "no model is loaded", "detail": []})
+    return {"status": "ready", "models": sorted(registry.models)}
+
+
+@router.get("/metrics", response_class=Response)
+def metrics() -> Response:
+    """Prometheus text format: requests by route and status, latencies, batch sizes, NFE."""
+    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
