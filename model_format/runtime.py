@@ -1,4 +1,8 @@
-"""Acting with a model folder through ONNX Runtime, without torch.
+"""The contract's runtime: acting with a model folder through ONNX Runtime, without torch.
+
+Every consumer acts through ``OnnxPolicy``: the service, ``training.evaluate`` and the
+figure tools. It needs numpy and onnxruntime, which ``model_format`` itself (the card and
+the step rule) does not import.
 
 Deterministic requests (the paper's evaluation, tail dropped) run ``policy.onnx``: the
 whole sampler and the Q-guided selection in one ONNX Runtime call. Stochastic requests

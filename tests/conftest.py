@@ -65,13 +65,49 @@ def tiny_model(tiny_run, tmp_path_factory) -> Path:
     return out
 
 
+# The service and client tests serve the shipped MultiGoal-v0 model: no training run and
+# no torch needed, so the serving install can run them.
+SERVED_MODEL = REPO / "models" / "MultiGoal-v0"
+
+
 @pytest.fixture
-def model_dir(tiny_model, tmp_path) -> Path:
-    """A fresh models dir holding a copy of the tiny model (tests may damage it)."""
+def shipped_model() -> Path:
+    """The shipped MultiGoal-v0 folder (read only)."""
+    return SERVED_MODEL
+
+
+@pytest.fixture
+def model_dir(tmp_path) -> Path:
+    """A fresh models dir holding a copy of the shipped MultiGoal-v0 (tests may damage it)."""
     target = tmp_path / "models"
     target.mkdir()
-    shutil.copytree(tiny_model, target / tiny_model.name)
+    shutil.copytree(SERVED_MODEL, target / SERVED_MODEL.name)
     return target
+
+
+@pytest.fixture
+def client(model_dir, monkeypatch):
+    """The service app (lifespan on) over ``model_dir``, through TestClient."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    monkeypatch.setenv("TRFP_MAX_BATCH", "64")
+    with TestClient(create_app()) as c:
+        yield c
+
+
+def post(client, **body):
+    """``POST /act`` with a JSON body."""
+    return client.post("/act", json=body)
+
+
+@pytest.fixture
+def live_server(model_dir):
+    """A real uvicorn process over ``model_dir``; yields its URL."""
+    with serve(model_dir) as url:
+        yield url
 
 
 def free_port() -> int:

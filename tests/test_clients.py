@@ -16,7 +16,7 @@ import pytest
 
 from clients.remote import RemotePolicy, RemotePolicyError
 from clients.rollout import make_vector_env, run_episodes, run_vector_episodes
-from tests.conftest import REPO, free_port, serve
+from tests.conftest import REPO, SERVED_MODEL, free_port, serve
 
 SHIPPED = REPO / "models"
 EVAL = [sys.executable, str(REPO / "clients" / "eval.py")]
@@ -26,10 +26,10 @@ WALKER_MIN_RETURN = 1000.0
 
 
 @pytest.fixture(scope="module")
-def server(tiny_model, tmp_path_factory):
-    """Serves the tiny MultiGoal-v0 model and, when shipped, InvertedPendulum-v5 and Walker2d-v5."""
+def server(tmp_path_factory):
+    """Serves the shipped MultiGoal-v0, InvertedPendulum-v5 and Walker2d-v5 models."""
     models = tmp_path_factory.mktemp("served")
-    shutil.copytree(tiny_model, models / tiny_model.name)
+    shutil.copytree(SERVED_MODEL, models / SERVED_MODEL.name)
     for name in ("InvertedPendulum-v5", "Walker2d-v5"):
         if (SHIPPED / name).is_dir():
             shutil.copytree(SHIPPED / name, models / name)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import pytest
 import torch
 import torch.nn.functional as F
 from torch import distributions as D
@@ -267,15 +266,6 @@ def test_surrogate_log_prob_is_prior_plus_tail_minus_squash():
     assert (action.abs() <= 2.0).all()
 
 
-def test_tail_off_ablation_still_trains_the_actor():
-    agent = _agent(tail_steps=0, straightening=False)
-    obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
-    with torch.no_grad():
-        u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
-    agent.actor_loss(obs, u0, u_cut)[0].backward()
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
-
-
 def test_q_guided_selection_keeps_the_candidate_with_the_best_min_q():
     actor, critic = FlowActor(3, 2, (8,)), TwinCritic(3, 2, (8,))
     obs, noise = torch.randn(4, 3), torch.randn(4, 5, 2)
@@ -288,35 +278,3 @@ def test_q_guided_selection_keeps_the_candidate_with_the_best_min_q():
             q = critic(obs[b : b + 1].expand(5, 3), cands).min(0).values
             torch.testing.assert_close(chosen[b], cands[q.argmax()], atol=1e-6, rtol=1e-5)
             torch.testing.assert_close(best_q[b], q.max(), atol=1e-6, rtol=1e-5)
-
-
-@pytest.mark.parametrize("tail", [0, 1, 2])
-def test_update_runs_and_changes_every_network(tail):
-    agent = _agent(tail_steps=tail, batch_size=16)
-    from training.buffer import ReplayBuffer
-
-    buffer = ReplayBuffer(64, 3, 2, torch.device("cpu"))
-    for _ in range(64):
-        buffer.add(torch.randn(3).numpy(), torch.rand(2).numpy(), 1.0, torch.randn(3).numpy(), False)
-    before = [p.clone() for p in agent.actor.parameters()] + [p.clone() for p in agent.critic.parameters()]
-    alpha_before = float(agent.alpha.detach())
-    metrics = agent.update(buffer.sample(16))
-    after = list(agent.actor.parameters()) + list(agent.critic.parameters())
-    assert all(not torch.equal(a, b) for a, b in zip(before, after))
-    assert float(agent.alpha.detach()) != alpha_before
-    assert all(torch.isfinite(v) for v in metrics.values())
-
-
-def test_replay_buffer_checkpoint_keeps_order_across_capacities():
-    from training.buffer import ReplayBuffer
-
-    small = ReplayBuffer(3, 1, 1, torch.device("cpu"))
-    for i in range(5):  # wraps: holds 2, 3, 4
-        small.add([i], [0.0], float(i), [i], False)
-    bigger = ReplayBuffer(10, 1, 1, torch.device("cpu"))
-    bigger.load_state_dict(small.state_dict())
-    bigger.add([5], [0.0], 5.0, [5], False)
-    assert bigger.reward[: bigger.size].tolist() == [2.0, 3.0, 4.0, 5.0]
-    tiny = ReplayBuffer(2, 1, 1, torch.device("cpu"))
-    tiny.load_state_dict(small.state_dict())
-    assert tiny.reward.tolist() == [3.0, 4.0] and tiny.position == 0

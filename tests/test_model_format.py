@@ -21,8 +21,8 @@ from model_format import (
 SHIPPED = Path(__file__).resolve().parent.parent / "models"
 
 
-def test_card_round_trips_and_files_match(tiny_model):
-    card = load_card(tiny_model)
+def test_card_round_trips_and_files_match(shipped_model):
+    card = load_card(shipped_model)
     assert card.env_id == "MultiGoal-v0" and card.obs_dim == 2 and card.act_dim == 2
     assert set(card.files) == set(ONNX_FILES)
     assert {"standard", "one_step"} <= set(card.eval)
@@ -30,13 +30,13 @@ def test_card_round_trips_and_files_match(tiny_model):
     assert ModelCard.model_validate_json(card.model_dump_json()) == card
 
 
-def test_folder_holds_only_the_card_and_onnx_files(tiny_model):
+def test_folder_holds_only_the_card_and_onnx_files(shipped_model):
     # No pickles: every file is JSON or a loadable ONNX model.
-    names = sorted(p.name for p in tiny_model.iterdir())
+    names = sorted(p.name for p in shipped_model.iterdir())
     assert names == sorted([CARD_FILE, *ONNX_FILES])
-    json.loads((tiny_model / CARD_FILE).read_text())
+    json.loads((shipped_model / CARD_FILE).read_text())
     for name in ONNX_FILES:
-        onnx.checker.check_model(onnx.load(str(tiny_model / name)))
+        onnx.checker.check_model(onnx.load(str(shipped_model / name)))
 
 
 def test_changed_file_fails_the_sha256_check(model_dir):
@@ -73,9 +73,9 @@ def test_card_that_is_not_json_is_refused(model_dir):
         read_card(model_dir / "MultiGoal-v0")
 
 
-def test_write_replaces_a_folder_only_when_complete(tiny_model, tmp_path):
-    card = read_card(tiny_model)
-    blobs = {n: (tiny_model / n).read_bytes() for n in ONNX_FILES}
+def test_write_replaces_a_folder_only_when_complete(shipped_model, tmp_path):
+    card = read_card(shipped_model)
+    blobs = {n: (shipped_model / n).read_bytes() for n in ONNX_FILES}
     dest = tmp_path / "m"
     write_model_folder(dest, card, blobs)
     assert load_card(dest) == card

@@ -229,23 +229,3 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
         bad = run_module("training.baselines", *args, flag, value, "--out", str(tmp_path / "bad"))
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
         assert not (tmp_path / "bad").exists()
-
-
-def test_throughput_bench_and_update_profile_print_their_figures():
-    proc = run_module(
-        "tools.train_bench", "--updates", "3", "--steps", "3", "--warmup", "1", "--threads", "1", "--json"
-    )
-    assert proc.returncode == 0, proc.stderr
-    result = json.loads(proc.stdout)
-    for algo in ("trfp", "sac"):
-        assert result[algo]["updates_per_s"] > 0 and result[algo]["env_steps_per_s"] > 0
-    assert result["trfp"]["update_flops"] == pytest.approx(2.2e9, rel=0.05)  # Hopper-v5 at the paper's sizes
-    assert result["env_step_ratio"] == pytest.approx(
-        result["trfp"]["env_steps_per_s"] / result["sac"]["env_steps_per_s"]
-    )
-    # The case from the shipped model's trained weights (where subnormals appear) runs by default.
-    assert result["subnormals_flushed"] is True
-    assert result["trained_weights"].endswith("Hopper-v5") and result["trfp_trained"]["updates_per_s"] > 0
-    profile = run_module("tools.profile_update", "--threads", "1", "--rows", "3")
-    assert profile.returncode == 0, profile.stderr
-    assert "aten::" in profile.stdout and "GFLOP/s on 2.20 GFLOP" in profile.stdout

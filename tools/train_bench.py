@@ -21,7 +21,7 @@ import torch
 
 from envs import make_env
 from model_format import ACTOR_FILE, CRITIC_FILE, load_card
-from training.agent import TRFPAgent
+from training.agent import TRFPAgent, build_actors
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
 from training.flow import gradient_cut
@@ -42,7 +42,8 @@ def trfp_update_flops(config: TrainConfig, obs_dim: int, act_dim: int) -> float:
     constants (input gradient only), and the straightening forward + backward.
     """
     b = config.batch_size
-    actor = 2 * mlp_macs([obs_dim + act_dim + 17, *config.hidden_sizes, 2 * act_dim])  # FLOPs per row
+    v_sde, _ = build_actors(config, obs_dim, act_dim)
+    actor = 2 * sum(layer.in_features * layer.out_features for layer in v_sde.linear_layers())  # FLOPs per row
     critic = 2 * 2 * mlp_macs([obs_dim + act_dim, *config.critic_sizes, 1])  # twin
     cut = gradient_cut(config.flow_steps, config.tail_steps)
     prefix_evals = sum(2 if config.solver == "heun" else 1 for _ in range(cut))

@@ -98,6 +98,11 @@ class FlowActor(nn.Module):
         self.net = mlp(actor_input_dim(obs_dim, act_dim), hidden, out_dim)
         self.register_buffer("frequencies", torch.tensor(TIME_FREQUENCIES), persistent=False)
 
+    def linear_layers(self) -> list[nn.Linear]:
+        """The affine layers in order (Mish between them, none after the last): the layout
+        that the ONNX graph builder, the weight loader and the FLOP count read."""
+        return [m for m in self.net if isinstance(m, nn.Linear)]
+
     def forward(self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Return ``(velocity, log_sigma)``; ``t`` is [B, 1]; log_sigma is None without a sigma head."""
         out = self.net(torch.cat([obs, u, time_features(t, self.frequencies)], dim=-1))

@@ -79,11 +79,10 @@ def mish(g: GraphBuilder, x: str) -> str:
     return g.op("Mul", [x, g.op("Div", [n, g.op("Add", [n, two])])])
 
 
-def _linear_layers(module) -> list[tuple[np.ndarray, np.ndarray]]:
+def _linear_layers(actor: FlowActor) -> list[tuple[np.ndarray, np.ndarray]]:
     return [
         (layer.weight.detach().cpu().numpy().astype(np.float32), layer.bias.detach().cpu().numpy().astype(np.float32))
-        for layer in module
-        if hasattr(layer, "weight")
+        for layer in actor.linear_layers()
     ]
 
 
@@ -91,7 +90,7 @@ class ActorWeights:
     """The actor's weights as initializers, shared by every place the actor is called."""
 
     def __init__(self, g: GraphBuilder, actor: FlowActor):
-        layers = _linear_layers(actor.net)
+        layers = _linear_layers(actor)
         self.act_dim = actor.act_dim
         self.freqs = g.const("time_freqs", np.array([TIME_FREQUENCIES], dtype=np.float32))
         self.hidden = [(g.const("actor_w", w), g.const("actor_b", b)) for w, b in layers[:-1]]
@@ -215,102 +214,92 @@ def critic_model(critic: TwinCritic, obs_dim: int, act_dim: int, metadata: dict[
     )
 
 
-def policy_model(
-    actor: FlowActor | VelocityFields, critic: TwinCritic, card: ModelCard, metadata: dict[str, str]
-) -> onnx.ModelProto:
-    """Deterministic transport for a runtime number of steps, then Q-guided selection.
-
-    Step ``i`` of ``steps`` integrates from ``i/steps`` to ``(i+1)/steps``: a Heun step
-    when the solver is Heun and the step ends inside the ODE prefix, an Euler step
-    otherwise (the rule of ``model_format.transport_plan``); a step starting inside the
-    prefix uses v_ode, a later one v_sde (the same weights with a shared prefix).
-    Candidate ``j`` of observation ``b`` starts from ``noise[b, j]``; the action with the
-    largest min(q1, q2) is returned.
-    """
-    fields = VelocityFields.of(actor)
-    g = GraphBuilder()
-    a, d = card.act_dim, card.obs_dim
-    actor_w = ActorWeights(g, fields.sde)
-    ode_w = ActorWeights(g, fields.ode) if fields.separate else actor_w
-    critic_w = CriticWeights(g, critic)
+def _candidate_rows(g: GraphBuilder, obs_dim: int, act_dim: int) -> tuple[str, str, str, str, str]:
+    """B and N from ``noise``, every observation repeated per candidate [B*N, D], the
+    candidates' u0 [B*N, A] and a column of ones [B*N, 1] (for the time inputs)."""
     i64 = lambda hint, v: g.const(hint, np.array(v, dtype=np.int64))  # noqa: E731
-    f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
-
-    # Shapes: B, N and the flattened candidate batch B*N.
     noise_shape = g.op("Shape", ["noise"])
     b = g.op("Slice", [noise_shape, i64("s0", [0]), i64("s1", [1])])
     n = g.op("Slice", [noise_shape, i64("s1b", [1]), i64("s2", [2])])
     bn = g.op("Mul", [b, n])
-    obs_rep = g.op(
-        "Reshape",
-        [
-            g.op(
-                "Expand", [g.op("Unsqueeze", ["obs", i64("ax1", [1])]), g.op("Concat", [b, n, i64("d", [d])], axis=0)]
-            ),
-            g.op("Concat", [bn, i64("d2", [d])], axis=0),
-        ],
+    expanded = g.op(
+        "Expand", [g.op("Unsqueeze", ["obs", i64("ax1", [1])]), g.op("Concat", [b, n, i64("d", [obs_dim])], axis=0)]
     )
-    u0 = g.op("Reshape", ["noise", g.op("Concat", [bn, i64("a", [a])], axis=0)])
+    obs_rep = g.op("Reshape", [expanded, g.op("Concat", [bn, i64("d2", [obs_dim])], axis=0)])
+    u0 = g.op("Reshape", ["noise", g.op("Concat", [bn, i64("a", [act_dim])], axis=0)])
     ones_col = g.op(
         "ConstantOfShape",
         [g.op("Concat", [bn, i64("one_i", [1])], axis=0)],
         value=helper.make_tensor("v", FLOAT, [1], [1.0]),
     )
-    steps_f = g.op("Cast", ["steps"], to=FLOAT)
-    dt = g.op("Div", [f32("one_f", 1.0), steps_f])
-    heun_solver = card.sampler.solver == "heun"
-    prefix_end = card.sampler.prefix_end
+    return b, n, obs_rep, u0, ones_col
 
-    # Loop body: (iteration, cond, u) -> (cond, u_next).
+
+def _branch(builder: GraphBuilder, name: str, output: str) -> onnx.GraphProto:
+    """The nodes of ``builder`` as an If branch with one output."""
+    return helper.make_graph(builder.nodes, name, [], [helper.make_tensor_value_info(output, FLOAT, None)])
+
+
+def _transport_step(
+    g: GraphBuilder,
+    sde_w: ActorWeights,
+    ode_w: ActorWeights,
+    separate: bool,
+    card: ModelCard,
+    dt: str,
+    obs_rep: str,
+    ones_col: str,
+) -> onnx.GraphProto:
+    """The Loop body ``(iteration, cond, u) -> (cond, u_next)``: one step of the step rule.
+
+    A Heun step (Heun solver, step ends inside the prefix) uses v_ode for both
+    evaluations; an Euler step uses v_ode when it starts inside the prefix, else v_sde.
+    """
+    f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
+    prefix_end = card.sampler.prefix_end
     body = g.sub()
     t0 = body.op("Mul", [body.op("Cast", ["iter"], to=FLOAT), dt])
     t1 = body.op("Add", [t0, dt])
-    t0_col = body.op("Mul", [ones_col, t0])
-    t1_col = body.op("Mul", [ones_col, t1])
+    t0_col, t1_col = body.op("Mul", [ones_col, t0]), body.op("Mul", [ones_col, t1])
     use_heun = body.op(
         "And",
         [
-            g.const("heun_solver", np.array(heun_solver)),
+            g.const("heun_solver", np.array(card.sampler.solver == "heun")),
             body.op("LessOrEqual", [t1, f32("prefix_end", prefix_end + TIME_TOLERANCE)]),
         ],
     )
-    heun = body.sub()  # Heun steps end inside the prefix: v_ode for both evaluations
+    heun = body.sub()
     v0 = ode_w.velocity(heun, obs_rep, "u_in", t0_col)
-    u_pred = heun.op("Add", ["u_in", heun.op("Mul", [v0, dt])])
-    v1 = ode_w.velocity(heun, obs_rep, u_pred, t1_col)
+    v1 = ode_w.velocity(heun, obs_rep, heun.op("Add", ["u_in", heun.op("Mul", [v0, dt])]), t1_col)
     heun.nodes.append(helper.make_node("Mul", [heun.op("Add", [v0, v1]), f32("half", 0.5)], ["v_heun"]))
     euler = body.sub()
-    if fields.separate:  # an Euler step starting inside the prefix is v_ode's, a later one v_sde's
+    if separate:
         ode_branch, sde_branch = euler.sub(), euler.sub()
-        v_ode = ode_w.velocity(ode_branch, obs_rep, "u_in", t0_col)
-        ode_branch.nodes.append(helper.make_node("Identity", [v_ode], ["v_ode_step"]))
-        v_sde = actor_w.velocity(sde_branch, obs_rep, "u_in", t0_col)
-        sde_branch.nodes.append(helper.make_node("Identity", [v_sde], ["v_sde_step"]))
+        ode_branch.nodes.append(
+            helper.make_node("Identity", [ode_w.velocity(ode_branch, obs_rep, "u_in", t0_col)], ["v_ode_step"])
+        )
+        sde_branch.nodes.append(
+            helper.make_node("Identity", [sde_w.velocity(sde_branch, obs_rep, "u_in", t0_col)], ["v_sde_step"])
+        )
         in_prefix = euler.op("Less", [t0, f32("prefix_start_bound", prefix_end - TIME_TOLERANCE)])
         euler_v = euler.op(
             "If",
             [in_prefix],
-            then_branch=helper.make_graph(
-                ode_branch.nodes, "ode_euler", [], [helper.make_tensor_value_info("v_ode_step", FLOAT, None)]
-            ),
-            else_branch=helper.make_graph(
-                sde_branch.nodes, "sde_euler", [], [helper.make_tensor_value_info("v_sde_step", FLOAT, None)]
-            ),
+            then_branch=_branch(ode_branch, "ode_euler", "v_ode_step"),
+            else_branch=_branch(sde_branch, "sde_euler", "v_sde_step"),
         )
     else:
-        euler_v = actor_w.velocity(euler, obs_rep, "u_in", t0_col)
+        euler_v = sde_w.velocity(euler, obs_rep, "u_in", t0_col)
     euler.nodes.append(helper.make_node("Identity", [euler_v], ["v_euler"]))
-    out_v = helper.make_tensor_value_info("v_heun", FLOAT, None)
-    out_e = helper.make_tensor_value_info("v_euler", FLOAT, None)
     velocity = body.op(
         "If",
         [use_heun],
-        then_branch=helper.make_graph(heun.nodes, "heun_step", [], [out_v]),
-        else_branch=helper.make_graph(euler.nodes, "euler_step", [], [out_e]),
+        then_branch=_branch(heun, "heun_step", "v_heun"),
+        else_branch=_branch(euler, "euler_step", "v_euler"),
     )
     body.nodes.append(helper.make_node("Add", ["u_in", body.op("Mul", [velocity, dt])], ["u_out"]))
     body.nodes.append(helper.make_node("Identity", ["cond_in"], ["cond_out"]))
-    body_graph = helper.make_graph(
+    return helper.make_graph(
         body.nodes,
         "transport_step",
         [
@@ -323,29 +312,30 @@ def policy_model(
             helper.make_tensor_value_info("u_out", FLOAT, None),
         ],
     )
-    # steps == 1 (one-step sampling, the case a control loop runs) skips the Loop: a flat
-    # branch with the one step from t = 0 to 1 is ~0.05 ms cheaper per call here.
+
+
+def _one_step(
+    g: GraphBuilder, ode_w: ActorWeights, card: ModelCard, obs_rep: str, u0: str, ones_col: str
+) -> GraphBuilder:
+    """``steps == 1`` (one-step sampling, what a control loop runs) without the Loop: a flat
+    branch with the one prefix step from t = 0 to 1, ~0.05 ms cheaper per call here."""
+    f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
     single = g.sub()
-    t0_zero = single.op("Mul", [ones_col, f32("zero_f", 0.0)])
-    v_one = ode_w.velocity(single, obs_rep, u0, t0_zero)  # one-step sampling is a prefix step
-    if heun_solver and 1.0 <= prefix_end + TIME_TOLERANCE:  # the step rule: Heun only inside the prefix
+    v_one = ode_w.velocity(single, obs_rep, u0, single.op("Mul", [ones_col, f32("zero_f", 0.0)]))
+    if card.sampler.solver == "heun" and 1.0 <= card.sampler.prefix_end + TIME_TOLERANCE:  # Heun only in the prefix
         v_end = ode_w.velocity(single, obs_rep, single.op("Add", [u0, v_one]), ones_col)
         v_one = single.op("Mul", [single.op("Add", [v_one, v_end]), f32("half_one", 0.5)])
     single.nodes.append(helper.make_node("Add", [u0, v_one], ["u_one"]))
-    multi = g.sub()
-    multi.nodes.append(helper.make_node("Loop", ["steps", "", u0], ["u_loop"], body=body_graph))
-    u_end = g.op(
-        "If",
-        [g.op("Equal", ["steps", g.const("one_step", np.array(1, dtype=np.int64))])],
-        then_branch=helper.make_graph(
-            single.nodes, "one_step", [], [helper.make_tensor_value_info("u_one", FLOAT, None)]
-        ),
-        else_branch=helper.make_graph(
-            multi.nodes, "transport", [], [helper.make_tensor_value_info("u_loop", FLOAT, None)]
-        ),
-    )
+    return single
 
-    # Squash into the action box, score every candidate, keep the best per observation.
+
+def _select_best(
+    g: GraphBuilder, critic_w: CriticWeights, card: ModelCard, u_end: str, obs_rep: str, b: str, n: str
+) -> None:
+    """Squash into the box, score every candidate by min(q1, q2), output the best per observation."""
+    i64 = lambda hint, v: g.const(hint, np.array(v, dtype=np.int64))  # noqa: E731
+    f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
+    a = card.act_dim
     low, high = np.array(card.action.low, np.float32), np.array(card.action.high, np.float32)
     actions = g.op(
         "Add", [g.op("Mul", [g.op("Tanh", [u_end]), f32("scale", (high - low) / 2)]), f32("bias", (high + low) / 2)]
@@ -361,22 +351,49 @@ def policy_model(
         "Expand",
         [g.op("Unsqueeze", [best, i64("ax2", [2])]), g.op("Concat", [b, i64("one_j", [1]), i64("a4", [a])], axis=0)],
     )
-    g.nodes.append(
-        helper.make_node(
-            "Reshape",
-            [g.op("GatherElements", [actions_3d, index], axis=1), g.op("Concat", [b, i64("a5", [a])], axis=0)],
-            ["action"],
-        )
+    chosen = g.op("GatherElements", [actions_3d, index], axis=1)
+    g.nodes.append(helper.make_node("Reshape", [chosen, g.op("Concat", [b, i64("a5", [a])], axis=0)], ["action"]))
+
+
+def policy_model(
+    actor: FlowActor | VelocityFields, critic: TwinCritic, card: ModelCard, metadata: dict[str, str]
+) -> onnx.ModelProto:
+    """Deterministic transport for a runtime number of steps, then Q-guided selection.
+
+    Step ``i`` of ``steps`` integrates from ``i/steps`` to ``(i+1)/steps``: a Heun step
+    when the solver is Heun and the step ends inside the ODE prefix, an Euler step
+    otherwise (the rule of ``model_format.transport_plan``); a step starting inside the
+    prefix uses v_ode, a later one v_sde (the same weights with a shared prefix).
+    Candidate ``j`` of observation ``b`` starts from ``noise[b, j]``; the action with the
+    largest min(q1, q2) is returned.
+    """
+    fields = VelocityFields.of(actor)
+    g = GraphBuilder()
+    sde_w = ActorWeights(g, fields.sde)
+    ode_w = ActorWeights(g, fields.ode) if fields.separate else sde_w
+    critic_w = CriticWeights(g, critic)
+    b, n, obs_rep, u0, ones_col = _candidate_rows(g, card.obs_dim, card.act_dim)
+    dt = g.op("Div", [g.const("one_f", np.array(1.0, np.float32)), g.op("Cast", ["steps"], to=FLOAT)])
+    body = _transport_step(g, sde_w, ode_w, fields.separate, card, dt, obs_rep, ones_col)
+    single = _one_step(g, ode_w, card, obs_rep, u0, ones_col)
+    multi = g.sub()
+    multi.nodes.append(helper.make_node("Loop", ["steps", "", u0], ["u_loop"], body=body))
+    u_end = g.op(
+        "If",
+        [g.op("Equal", ["steps", g.const("one_step", np.array(1, dtype=np.int64))])],
+        then_branch=_branch(single, "one_step", "u_one"),
+        else_branch=_branch(multi, "transport", "u_loop"),
     )
+    _select_best(g, critic_w, card, u_end, obs_rep, b, n)
     return _model(
         g,
         "trfp_policy",
         [
-            _io("obs", ["batch", d]),
-            _io("noise", ["batch", "candidates", a]),
+            _io("obs", ["batch", card.obs_dim]),
+            _io("noise", ["batch", "candidates", card.act_dim]),
             helper.make_tensor_value_info("steps", TensorProto.INT64, []),
         ],
-        [_io("action", ["batch", a]), _io("q_value", ["batch"])],
+        [_io("action", ["batch", card.act_dim]), _io("q_value", ["batch"])],
         metadata,
     )
 
@@ -396,7 +413,7 @@ def load_onnx_weights(actor_path, critic_path, actor: FlowActor, critic: TwinCri
     biases = by_prefix(a_model, "actor_b")
     weights.append(np.concatenate(by_prefix(a_model, "actor_wv") + by_prefix(a_model, "actor_ws")))
     biases.append(np.concatenate(by_prefix(a_model, "actor_bv") + by_prefix(a_model, "actor_bs")))
-    layers = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+    layers = actor.linear_layers()
     if len(layers) != len(weights):
         raise ValueError(f"{actor_path} has {len(weights)} layers, the actor {len(layers)}")
     with torch.no_grad():

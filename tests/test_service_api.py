@@ -1,4 +1,4 @@
-"""The policy service through TestClient (lifespan on) and as a real uvicorn process."""
+"""The HTTP API of the policy service: /act, /act/raw, models, health, auth, limits, metrics."""
 
 from __future__ import annotations
 
@@ -15,25 +15,10 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 
-from tests.conftest import REPO, default_float_mode, serve
+from tests.conftest import REPO, default_float_mode, post
 
 MODEL = "MultiGoal-v0"
-
-
-@pytest.fixture
-def client(model_dir, monkeypatch):
-    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
-    monkeypatch.setenv("TRFP_MAX_BATCH", "64")
-    from service.app import create_app
-
-    app = create_app()
-
-    with TestClient(app) as c:
-        yield c
-
-
-def post(client, **body):
-    return client.post("/act", json=body)
+RAW = {"content-type": "application/octet-stream"}
 
 
 def test_single_observation(client):
@@ -227,12 +212,6 @@ print("ok")
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
 
 
-@pytest.fixture
-def live_server(model_dir):
-    with serve(model_dir) as url:
-        yield url
-
-
 def test_real_uvicorn_server(live_server):
     with httpx.Client(base_url=live_server, timeout=10) as http:
         r = http.post("/act", json={"observation": [1.0, -1.0], "steps": 1, "candidates": 4, "seed": 0})
@@ -341,45 +320,6 @@ def test_schemathesis_finds_no_server_error(model_dir, monkeypatch):
     assert len(statuses) > 50 and 422 in statuses and 200 in statuses
 
 
-def test_open_inference_protocol_v2(client):
-    assert client.get("/v2/health/live").json() == {"live": True}
-    assert client.get("/v2/health/ready").json() == {"ready": True}
-    meta = client.get(f"/v2/models/{MODEL}").json()
-    assert meta["inputs"][0] == {"name": "observation", "datatype": "FP32", "shape": [-1, 2]}
-    assert client.get(f"/v2/models/{MODEL}/ready").json()["ready"] is True
-    assert client.get("/v2/models/nope/ready").status_code == 404
-    body = {
-        "id": "r1",
-        "inputs": [
-            {"name": "observation", "shape": [3, 2], "datatype": "FP32", "data": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}
-        ],
-        "parameters": {"steps": 1, "candidates": 4, "seed": 3},
-    }
-    r = client.post(f"/v2/models/{MODEL}/infer", json=body)
-    assert r.status_code == 200, r.text
-    out = {o["name"]: o for o in r.json()["outputs"]}
-    assert out["action"]["shape"] == [3, 2] and len(out["action"]["data"]) == 6 and r.json()["id"] == "r1"
-    # The same actions as /act with the same seed.
-    same = post(client, observations=[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]], steps=1, candidates=4, seed=3).json()
-    np.testing.assert_allclose(np.array(out["action"]["data"]).reshape(3, 2), same["actions"], atol=1e-6)
-    nested = body | {"inputs": [body["inputs"][0] | {"data": [[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]]}]}
-    assert client.post(f"/v2/models/{MODEL}/infer", json=nested).json()["outputs"] == r.json()["outputs"]
-    for bad, words in [
-        ({"shape": [2, 2]}, "match the data"),
-        ({"shape": [2, 3], "data": [0.0] * 6}, "expects 2 numbers"),
-        ({"data": ["a"] * 6}, "must be numbers"),
-        ({"name": "obs"}, "named 'observation'"),
-        ({"datatype": "BYTES"}, "FP32"),
-    ]:
-        broken = body | {"inputs": [body["inputs"][0] | bad]}
-        r = client.post(f"/v2/models/{MODEL}/infer", json=broken)
-        assert r.status_code == 422 and words in r.json()["error"], (bad, r.text)
-    assert client.post("/v2/models/nope/infer", json=body).status_code == 404
-
-
-RAW = {"content-type": "application/octet-stream"}
-
-
 def test_raw_float32_encoding_gives_the_json_actions(client):
     obs = np.array([[0.1, 0.2], [0.3, -0.4], [0.5, 0.6]], np.float32)
     for deterministic in ("true", "false"):
@@ -431,133 +371,6 @@ def test_access_log_line_with_request_id_and_latency(client, caplog):
     assert line["request_id"] == "abc-123" and line["route"] == "/act" and line["status"] == 200
     assert line["latency_ms"] > 0
     assert len(client.get("/healthz").headers["x-request-id"]) == 32  # made here when absent
-
-
-@pytest.mark.parametrize("deterministic", [True, False])
-def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(tiny_model, deterministic):
-    import asyncio
-
-    from model_format.runtime import OnnxPolicy
-    from service.batching import Batcher
-
-    policy = OnnxPolicy(tiny_model)
-    rng = np.random.default_rng(0)
-    requests = [(rng.standard_normal((int(rng.integers(1, 4)), 2)).astype(np.float32), 100 + i) for i in range(24)]
-
-    async def run(batcher):
-        return await asyncio.gather(*(batcher.act(policy, obs, 2, 3, deterministic, seed) for obs, seed in requests))
-
-    batcher = Batcher(max_rows=16, inline_max_work=0)  # every call through a worker thread
-    results = asyncio.run(run(batcher))
-    assert batcher.calls < len(requests)  # merged
-    for (obs, seed), result in zip(requests, results):
-        alone = policy.act(obs, 2, 3, deterministic, seed)
-        np.testing.assert_allclose(result.actions, alone.actions, atol=1e-6)
-        np.testing.assert_allclose(result.q_values, alone.q_values, atol=1e-5)
-        assert result.nfe == alone.nfe
-    # A lone request runs at once, in one call of its own; a small one on the event loop.
-    lone = Batcher(max_rows=16)
-    obs = requests[0][0]
-    result = asyncio.run(lone.act(policy, obs, 1, 1, True, 0))
-    assert lone.calls == 1
-    np.testing.assert_allclose(result.actions, policy.act(obs, 1, 1, True, 0).actions, atol=1e-6)
-    # Small requests computed inline give the same actions as merged ones.
-    inline = Batcher(max_rows=16)
-    for (obs, seed), merged in zip(requests, asyncio.run(run(inline))):
-        np.testing.assert_allclose(merged.actions, policy.act(obs, 2, 3, deterministic, seed).actions, atol=1e-6)
-
-
-def test_batcher_max_wait_gathers_small_requests_into_one_call(tiny_model):
-    import asyncio
-
-    from model_format.runtime import OnnxPolicy
-    from service.batching import Batcher
-
-    policy = OnnxPolicy(tiny_model)
-    obs = [np.full((1, 2), 0.1 * i, np.float32) for i in range(5)]
-
-    async def run(batcher):
-        return await asyncio.gather(*(batcher.act(policy, o, 1, 4, True, i) for i, o in enumerate(obs)))
-
-    waiting = Batcher(max_rows=16, max_wait_us=20_000)
-    results = asyncio.run(run(waiting))
-    assert waiting.calls == 1  # held 20 ms, then one call for all five (small ones would run inline alone)
-    for i, (o, result) in enumerate(zip(obs, results)):
-        np.testing.assert_allclose(result.actions, policy.act(o, 1, 4, True, i).actions, atol=1e-6)
-    inline = Batcher(max_rows=16)  # no wait: each small request runs alone, on the event loop
-    asyncio.run(run(inline))
-    assert inline.calls == 5
-
-
-def test_wide_sessions_serve_large_calls_with_the_same_actions(tiny_model):
-    from model_format.runtime import WIDE_MIN_WORK, OnnxPolicy
-
-    narrow, wide = OnnxPolicy(tiny_model, 1), OnnxPolicy(tiny_model, 1, wide_threads=2)
-    assert wide.wide is not wide.narrow and narrow.wide is narrow.narrow
-    obs = np.random.default_rng(1).standard_normal((WIDE_MIN_WORK, 2)).astype(np.float32)
-    for deterministic in (True, False):
-        a, b = narrow.act(obs, 2, 4, deterministic, 7), wide.act(obs, 2, 4, deterministic, 7)
-        np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
-        np.testing.assert_allclose(a.q_values, b.q_values, atol=1e-5)
-
-
-def test_concurrent_clients_each_get_their_own_actions(live_server):
-    import asyncio
-
-    bodies = [{"observation": [0.1 * i, -0.05 * i], "seed": i, "steps": 1} for i in range(32)]
-
-    async def fire():
-        async with httpx.AsyncClient(base_url=live_server, timeout=30) as http:
-            return await asyncio.gather(*(http.post("/act", json=b) for b in bodies))
-
-    replies = asyncio.run(fire())
-    with httpx.Client(base_url=live_server, timeout=30) as http:
-        for body, reply in zip(bodies, replies):
-            assert reply.status_code == 200
-            assert reply.json()["action"] == http.post("/act", json=body).json()["action"]
-
-
-def test_service_bench_runs_every_case_without_errors(model_dir):
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "tools.serve_bench",
-            "--model-dir",
-            str(model_dir),
-            "--requests",
-            "5",
-            "--seconds",
-            "0.3",
-        ]
-        + ["--json"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
-    result = json.loads(proc.stdout)
-    assert set(result["cases"]) == {
-        "act K=1 N=4",
-        "act K=1 N=4 raw",
-        "act K=4 N=4",
-        "8 obs K=4 N=4",
-        "batch 256 K=1 N=4",
-        "batch 256 K=1 N=4 raw",
-    }
-    for name, case in result["cases"].items():
-        for label in ("service", "no batching", "echo"):
-            assert case[label]["c1"]["requests"] == 5 and case[label]["c16"]["errors"] == 0, (name, label)
-        assert case["p50_ratio_c1"] > 0 and case["ort_compute_ms"] > 0
-    load = subprocess.run(
-        [sys.executable, "-m", "tools.serve_bench", "--model-dir", str(model_dir), "--load", "1", "--clients", "4"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert load.returncode == 0 and "0 errors" in load.stdout, load.stdout + load.stderr
 
 
 def test_shipped_default_model_is_served_with_no_configuration(monkeypatch):

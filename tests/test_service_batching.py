@@ -1,0 +1,95 @@
+"""Dynamic batching, wide sessions and concurrent clients."""
+
+from __future__ import annotations
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.conftest import SERVED_MODEL
+
+MODEL = "MultiGoal-v0"
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(deterministic):
+    import asyncio
+
+    from model_format.runtime import OnnxPolicy
+    from service.batching import Batcher
+
+    policy = OnnxPolicy(SERVED_MODEL)
+    rng = np.random.default_rng(0)
+    requests = [(rng.standard_normal((int(rng.integers(1, 4)), 2)).astype(np.float32), 100 + i) for i in range(24)]
+
+    async def run(batcher):
+        return await asyncio.gather(*(batcher.act(policy, obs, 2, 3, deterministic, seed) for obs, seed in requests))
+
+    batcher = Batcher(max_rows=16, inline_max_work=0)  # every call through a worker thread
+    results = asyncio.run(run(batcher))
+    assert batcher.calls < len(requests)  # merged
+    for (obs, seed), result in zip(requests, results):
+        alone = policy.act(obs, 2, 3, deterministic, seed)
+        np.testing.assert_allclose(result.actions, alone.actions, atol=1e-6)
+        np.testing.assert_allclose(result.q_values, alone.q_values, atol=1e-5)
+        assert result.nfe == alone.nfe
+    # A lone request runs at once, in one call of its own; a small one on the event loop.
+    lone = Batcher(max_rows=16)
+    obs = requests[0][0]
+    result = asyncio.run(lone.act(policy, obs, 1, 1, True, 0))
+    assert lone.calls == 1
+    np.testing.assert_allclose(result.actions, policy.act(obs, 1, 1, True, 0).actions, atol=1e-6)
+    # Small requests computed inline give the same actions as merged ones.
+    inline = Batcher(max_rows=16)
+    for (obs, seed), merged in zip(requests, asyncio.run(run(inline))):
+        np.testing.assert_allclose(merged.actions, policy.act(obs, 2, 3, deterministic, seed).actions, atol=1e-6)
+
+
+def test_batcher_max_wait_gathers_small_requests_into_one_call():
+    import asyncio
+
+    from model_format.runtime import OnnxPolicy
+    from service.batching import Batcher
+
+    policy = OnnxPolicy(SERVED_MODEL)
+    obs = [np.full((1, 2), 0.1 * i, np.float32) for i in range(5)]
+
+    async def run(batcher):
+        return await asyncio.gather(*(batcher.act(policy, o, 1, 4, True, i) for i, o in enumerate(obs)))
+
+    waiting = Batcher(max_rows=16, max_wait_us=20_000)
+    results = asyncio.run(run(waiting))
+    assert waiting.calls == 1  # held 20 ms, then one call for all five (small ones would run inline alone)
+    for i, (o, result) in enumerate(zip(obs, results)):
+        np.testing.assert_allclose(result.actions, policy.act(o, 1, 4, True, i).actions, atol=1e-6)
+    inline = Batcher(max_rows=16)  # no wait: each small request runs alone, on the event loop
+    asyncio.run(run(inline))
+    assert inline.calls == 5
+
+
+def test_wide_sessions_serve_large_calls_with_the_same_actions():
+    from model_format.runtime import WIDE_MIN_WORK, OnnxPolicy
+
+    narrow, wide = OnnxPolicy(SERVED_MODEL, 1), OnnxPolicy(SERVED_MODEL, 1, wide_threads=2)
+    assert wide.wide is not wide.narrow and narrow.wide is narrow.narrow
+    obs = np.random.default_rng(1).standard_normal((WIDE_MIN_WORK, 2)).astype(np.float32)
+    for deterministic in (True, False):
+        a, b = narrow.act(obs, 2, 4, deterministic, 7), wide.act(obs, 2, 4, deterministic, 7)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-6)
+        np.testing.assert_allclose(a.q_values, b.q_values, atol=1e-5)
+
+
+def test_concurrent_clients_each_get_their_own_actions(live_server):
+    import asyncio
+
+    bodies = [{"observation": [0.1 * i, -0.05 * i], "seed": i, "steps": 1} for i in range(32)]
+
+    async def fire():
+        async with httpx.AsyncClient(base_url=live_server, timeout=30) as http:
+            return await asyncio.gather(*(http.post("/act", json=b) for b in bodies))
+
+    replies = asyncio.run(fire())
+    with httpx.Client(base_url=live_server, timeout=30) as http:
+        for body, reply in zip(bodies, replies):
+            assert reply.status_code == 200
+            assert reply.json()["action"] == http.post("/act", json=body).json()["action"]
