@@ -58,3 +58,13 @@ def test_a_bad_setting_is_one_line_and_startup_stops():
     )
     output = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "TRFP_ORT_THREADS" in output and "Traceback" not in output, output
+
+
+def test_evaluation_and_plotting_import_no_torch():
+    script = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import training.plot, training.evaluate, training.metrics, training.protocols\n"
+        "print('ok')"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "ok", proc.stderr

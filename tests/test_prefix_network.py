@@ -14,11 +14,12 @@ from tests.conftest import REPO, TINY, run_module
 from tests.test_export import _torch_candidates
 from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
-from training.checkpoint import load_checkpoint, read_metrics
+from training.checkpoint import load_checkpoint
 from training.config import TrainConfig
 from training.diagnostics import action_log_densities, diagnostics
 from training.export import build_networks
 from training.flow import integrate, standard_normal_log_prob
+from training.metrics import read_metrics
 from training.networks import VelocityFields
 
 

@@ -13,8 +13,9 @@ import torch
 
 from envs import make_env, run_episodes
 from tests.conftest import PYTHON, REPO, TINY, run_module
-from training.checkpoint import load_checkpoint, read_metrics
+from training.checkpoint import load_checkpoint
 from training.config import TrainConfig
+from training.metrics import read_metrics
 
 VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # timings differ run to run
 

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from envs import UsageError, make_env, run_episodes
-from training.checkpoint import MetricsCSV, read_metrics
 from training.config import check_flags
+from training.metrics import MetricsCSV, read_metrics
 from training.numerics import flush_subnormals
 from training.protocols import EVAL_SEED_OFFSET
 

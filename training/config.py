@@ -11,6 +11,8 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 
+CONFIG_FILE = "config.json"  # a run folder's config, written by training.train
+
 
 def _opt(default, help: str, **kw):  # noqa: A002 - mirrors argparse's name
     return field(default=default, metadata={"help": help, **kw})

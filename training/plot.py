@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from training.checkpoint import CONFIG_FILE, METRICS_FILE, read_metrics
+from training.config import CONFIG_FILE
+from training.metrics import METRICS_FILE, read_metrics
 from training.protocols import PROTOCOLS
 
 

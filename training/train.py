@@ -30,15 +30,14 @@ from training.checkpoint import (
     CONFIG_FILE,
     Checkpoint,
     CheckpointError,
-    MetricsCSV,
     load_checkpoint,
     load_config,
     save_checkpoint,
     save_config,
-    truncate_metrics,
 )
 from training.config import TrainConfig, add_config_arguments, config_differences, config_from_args
 from training.diagnostics import diagnostics
+from training.metrics import MetricsCSV, truncate_metrics
 from training.numerics import flush_subnormals
 from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 
