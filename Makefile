@@ -27,7 +27,7 @@ setup-serve: $(SERVE_VENV)/.installed
 
 ## Serve the shipped models (the serving install has no torch).
 serve: $(SERVE_VENV)/.installed
-	$(SERVE_VENV)/bin/uvicorn service.app:app --host $(HOST) --port $(PORT)
+	$(SERVE_VENV)/bin/uvicorn service.app:app --host $(HOST) --port $(PORT) --timeout-keep-alive 5
 
 ## Run the test suite; pytest's "no tests collected" (exit 5) is a failure.
 test: $(VENV)/.installed

@@ -16,15 +16,28 @@ services:
       # One thread per replica: the replicas already share the cores.
       TRFP_ORT_WIDE_THREADS: ${TRFP_ORT_WIDE_THREADS:-1}
       TRFP_MAX_BATCH: ${TRFP_MAX_BATCH:-1024}
-      TRFP_API_KEY: ${TRFP_API_KEY:-}
+      # Required: an empty key is refused by the service, and a deployment without one is open.
+      TRFP_API_KEY: ${TRFP_API_KEY:?set TRFP_API_KEY to the key clients must send}
     volumes:
       # Models come from a volume: a new model folder needs no rebuild.
       - ${TRFP_MODELS:-../models}:/models:ro
     deploy:
       mode: replicated
       replicas: ${TRFP_REPLICAS:-2}
+    # Least privilege: read-only root, no capabilities, no privilege gain, bounded resources.
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop:
+      - ALL
+    security_opt:
+      - no-new-privileges:true
+    mem_limit: ${TRFP_MEM_LIMIT:-1g}
+    cpus: ${TRFP_CPUS:-1.0}
+    pids_limit: 256
     healthcheck:
-      test: ["CMD", "python3", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status != 200)"]
+      # Ready, not only alive: a replica with no model loaded is not healthy.
+      test: ["CMD", "python3", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
       interval: 10s
       timeout: 3s
       retries: 3
@@ -45,4 +58,17 @@ services:
     depends_on:
       policy:
         condition: service_healthy
+    # nginx writes its config at start and switches to its worker user: only those rights.
+    cap_drop:
+      - ALL
+    cap_add:
+      - CHOWN
+      - SETUID
+      - SETGID
+      - NET_BIND_SERVICE
+      - DAC_OVERRIDE
+    security_opt:
+      - no-new-privileges:true
+    mem_limit: 256m
+    pids_limit: 128
     restart: unless-stopped

@@ -37,6 +37,8 @@ if [ "${1:-}" = "--detect" ]; then
 fi
 
 engine=$(detect) || { echo "smoke: no usable Docker engine or podman + podman-compose" >&2; exit 1; }
+# compose requires a key (an open deployment is refused); the smoke test makes one up.
+export TRFP_API_KEY=${TRFP_API_KEY:-smoke-$RANDOM$RANDOM$RANDOM}
 if [ "$engine" = docker ]; then
   compose=(docker compose)
 else
@@ -95,7 +97,7 @@ done
 
 instances=()
 for i in $(seq 1 "$requests"); do
-  headers=$(curl -fsS -D - -o /tmp/trfp-smoke-body.json -H 'content-type: application/json' \
+  headers=$(curl -fsS -D - -o /tmp/trfp-smoke-body.json -H 'content-type: application/json' -H "x-api-key: $TRFP_API_KEY" \
     -d '{"model": "InvertedPendulum-v5", "observation": [0, 0.1, 0, -0.1], "steps": 1, "seed": '"$i"'}' "$url/act")
   grep -q '"action"' /tmp/trfp-smoke-body.json || { echo "smoke: FAIL: /act answered $(cat /tmp/trfp-smoke-body.json)" >&2; exit 1; }
   instances+=("$(printf '%s\n' "$headers" | tr -d '\r' | awk -F': ' 'tolower($1) == "x-trfp-instance" { print $2 }')")
@@ -104,6 +106,11 @@ distinct=$(printf '%s\n' "${instances[@]}" | sort -u | grep -c .)
 echo "smoke: $requests /act requests answered by $distinct replicas: $(printf '%s\n' "${instances[@]}" | sort | uniq -c | tr -s ' ' | tr '\n' ';')"
 if [ "$distinct" -lt 2 ]; then
   echo "smoke: FAIL: expected both replicas to answer" >&2
+  exit 1
+fi
+unkeyed=$(curl -s -o /dev/null -w '%{http_code}' -H 'content-type: application/json' -d '{"observation": [0, 0, 0, 0]}' "$url/act")
+if [ "$unkeyed" != 401 ]; then
+  echo "smoke: FAIL: /act without the key answered $unkeyed, not 401" >&2
   exit 1
 fi
 echo "smoke: PASS"

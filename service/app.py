@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.batching import Batcher
 from service.core import ActingCore
 from service.errors import ServiceError, error_body, http_status
-from service.middleware import BodyLimit, InstanceHeader, Metrics
+from service.middleware import AccessGate, BodyLimit, InstanceHeader, Metrics
 from service.registry import ModelRegistry
 from service.routes import act, health, models, oip
 from service.schemas import ErrorBody
@@ -89,6 +89,20 @@ def install_error_handlers(app: FastAPI) -> None:
         )
 
 
+# Bytes of one observation value as JSON at most ("-1.2345678901234567e-308," is 25).
+JSON_BYTES_PER_VALUE = 32
+BODY_OVERHEAD_BYTES = 64 * 1024
+
+
+def body_limit(settings: Settings, registry: ModelRegistry | None) -> int:
+    """TRFP_MAX_BODY_BYTES, else the largest valid request of the loaded models: max_batch
+    observations of the widest model as JSON, plus room for the other fields."""
+    if settings.max_body_bytes is not None:
+        return settings.max_body_bytes
+    widest = max((p.card.obs_dim for p in registry.models.values()), default=1) if registry else 1
+    return settings.max_batch * widest * JSON_BYTES_PER_VALUE + BODY_OVERHEAD_BYTES
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service app; ``settings`` default to the ``TRFP_*`` environment."""
     settings = settings or load_settings()
@@ -96,8 +110,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         configure_logging(settings.access_log)
+        if settings.api_key is None:
+            log.warning(
+                "TRFP_API_KEY is not set: every route is open to anyone who can reach this port "
+                "(/act, /act/raw, /v2 inference, /models/reload, /metrics, /docs); set a key to close them"
+            )
         registry = ModelRegistry(
-            settings.model_dir, settings.ort_threads, settings.default_model, settings.ort_wide_threads
+            settings.model_dir,
+            settings.ort_threads,
+            settings.default_model,
+            settings.ort_wide_threads,
+            max_steps=settings.max_steps,
         )
         registry.load_all()
         batcher = Batcher(settings.batch_max_rows, settings.batch_wait_us) if settings.batching else None
@@ -113,8 +136,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.add_middleware(InstanceHeader, instance=settings.instance)
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    app.add_middleware(Metrics)  # outermost: counts every answer, 413s included
+    core = lambda: getattr(app.state, "core", None)  # noqa: E731 - set by the lifespan
+    app.add_middleware(BodyLimit, limit=lambda: body_limit(settings, core().registry if core() else None))
+    key = settings.api_key.get_secret_value() if settings.api_key else None
+    app.add_middleware(AccessGate, api_key=key, public_paths=settings.public_paths)  # before any body is read
+    app.add_middleware(Metrics)  # outermost: counts every answer, 401s and 413s included
     install_error_handlers(app)
     for router in (act.router, oip.router, health.router, models.router):  # /act first: the hot route
         app.include_router(router)

@@ -37,14 +37,35 @@ def call_work(policy: OnnxPolicy, rows: int, steps: int, candidates: int, determ
 
 
 async def run_policy(
-    policy: OnnxPolicy, obs, u0, eps, steps: int, deterministic: bool, inline_max_work: int = INLINE_MAX_WORK
+    policy: OnnxPolicy,
+    obs,
+    u0,
+    eps,
+    steps: int,
+    deterministic: bool,
+    inline_max_work: int = INLINE_MAX_WORK,
+    heavy: asyncio.Semaphore | None = None,
 ) -> Actions:
     """``policy.act_with_noise``: inline when small (returns without suspending), else in a
-    worker thread (ONNX Runtime releases the GIL: the event loop keeps accepting requests)."""
+    worker thread (ONNX Runtime releases the GIL: the event loop keeps accepting requests).
+
+    ``heavy`` bounds the worker-thread calls running at once. A call holds its slot until
+    its thread is done, even when the request waiting for it was dropped at its deadline
+    (a running ONNX Runtime call cannot be stopped), so dropped work never piles up.
+    """
     if call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic) <= inline_max_work:
         return policy.act_with_noise(obs, u0, eps, steps, deterministic)
     loop = asyncio.get_running_loop()
-    return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
+    if heavy is None:
+        return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
+    await heavy.acquire()
+    try:
+        future = loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
+    except BaseException:
+        heavy.release()
+        raise
+    future.add_done_callback(lambda _done: heavy.release())
+    return await asyncio.shield(future)
 
 
 @dataclass
@@ -61,6 +82,7 @@ class Batcher:
     def __init__(self, max_rows: int, max_wait_us: int = 0, inline_max_work: int = INLINE_MAX_WORK):
         self.max_rows, self.max_wait_s = max_rows, max_wait_us / 1e6
         self.inline_max_work = inline_max_work
+        self.heavy: asyncio.Semaphore | None = None  # set by the acting core (TRFP_HEAVY_CONCURRENCY)
         self._queues: dict[tuple, deque[_Pending]] = defaultdict(deque)
         self._running: set[tuple] = set()
         self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
@@ -72,7 +94,7 @@ class Batcher:
         u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
         if obs.shape[0] >= self.max_rows:  # nothing to merge with: run now, beside other calls
             self.calls += 1
-            return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work)
+            return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy)
         key = (id(policy), steps, candidates, deterministic)
         if key not in self._running and self.max_wait_s == 0:
             # Alone: run at once, without a queue or a task; requests that come while it
@@ -80,7 +102,7 @@ class Batcher:
             self.calls += 1
             self._running.add(key)
             try:
-                return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work)
+                return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy)
             finally:
                 if self._queues.get(key):
                     asyncio.create_task(self._drain(key, policy, steps, deterministic))  # keeps the key running
@@ -109,7 +131,9 @@ class Batcher:
                 eps = np.concatenate([p.eps for p in group], axis=1)
                 self.calls += 1
                 try:
-                    result = await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work)
+                    result = await run_policy(
+                        policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy
+                    )
                 except Exception as exc:  # hand the failure to every waiting request
                     for p in group:
                         if not p.future.done():

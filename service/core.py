@@ -7,15 +7,16 @@ that decodes its own body and calls ``ActingCore.act``; refusals are the domain 
 
 from __future__ import annotations
 
-import hmac
-from collections.abc import Callable
+import asyncio
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from model_format.runtime import Actions, OnnxPolicy
-from service.batching import Batcher, run_policy
-from service.errors import InvalidInput, OverLimit, Unauthenticated, UnknownModel
+from service.auth import key_matches
+from service.batching import Batcher, call_work, run_policy
+from service.errors import ClientGone, DeadlineExceeded, InvalidInput, OverLimit, Unauthenticated, UnknownModel
 from service.middleware import BATCH, NFE
 from service.registry import ModelRegistry
 from service.settings import Settings
@@ -40,16 +41,20 @@ class ActingCore:
 
     def __init__(self, settings: Settings, registry: ModelRegistry, batcher: Batcher | None):
         self.settings, self.registry, self.batcher = settings, registry, batcher
+        # Heavy calls (worker threads) run at most this many at once: cheap requests and
+        # health checks keep a core while the heaviest allowed request runs.
+        self.heavy = asyncio.Semaphore(settings.heavy_concurrency)
+        if batcher is not None:
+            batcher.heavy = self.heavy
 
     def authenticate(self, api_key: str | None, authorization: str | None = None) -> None:
-        """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time."""
+        """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time.
+
+        Over HTTP the ASGI gate has checked it already, before the body was read; the core
+        checks again so that every transport (gRPC too) gets the same rule.
+        """
         expected = self.settings.api_key
-        if expected is None:
-            return
-        given = api_key or ""
-        if not given and authorization and authorization.lower().startswith("bearer "):
-            given = authorization[7:].strip()
-        if not hmac.compare_digest(given.encode(), expected.get_secret_value().encode()):
+        if expected is not None and not key_matches(expected.get_secret_value(), api_key, authorization):
             raise Unauthenticated("missing or wrong API key (send X-API-Key or Authorization: Bearer)")
 
     def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
@@ -84,21 +89,62 @@ class ActingCore:
         observations: Callable[[OnnxPolicy], np.ndarray],
         api_key: str | None = None,
         authorization: str | None = None,
+        disconnected: Callable[[], Awaitable[bool]] | None = None,
+        field: str = "observations",
     ) -> Acted:
         """One request, in order: key, model, sampler settings, observations (decoded by the
-        transport's ``observations(policy)``), then the policy through the batcher."""
+        transport's ``observations(policy)``), the work limit, then the policy through the
+        batcher under the request deadline. ``disconnected`` tells whether the client has
+        gone (checked before heavy work starts); ``field`` names the observations in errors."""
         self.authenticate(api_key, authorization)
         name, policy = self.find_model(model)
         steps, candidates = self.sampler_settings(policy, steps, candidates)
         obs = observations(policy)
-        if self.batcher is not None:
-            result = await self.batcher.act(policy, obs, steps, candidates, deterministic, seed)
-        else:
-            u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
-            result = await run_policy(policy, obs, u0, eps, steps, deterministic)
+        work = call_work(policy, obs.shape[0], steps, candidates, deterministic)
+        if work > self.settings.max_work:
+            raise OverLimit(
+                f"this request costs {work} actor evaluations (observations x candidates x evaluations per "
+                f"candidate); the limit is {self.settings.max_work} (TRFP_MAX_WORK): send fewer observations, "
+                "steps or candidates"
+            )
+        try:
+            result = await asyncio.wait_for(
+                self._run(policy, obs, steps, candidates, deterministic, seed, disconnected),
+                self.settings.request_timeout_s,
+            )
+        except TimeoutError:
+            raise DeadlineExceeded(
+                f"the request was still computing after {self.settings.request_timeout_s:g} s "
+                "(TRFP_REQUEST_TIMEOUT_S); send less work or retry later"
+            ) from None
+        check_outputs(policy, result, field, single=field == "observation")
         BATCH.observe(obs.shape[0])
         NFE.observe(result.nfe)
         return Acted(name, steps, candidates, deterministic, obs, result)
+
+    async def _run(self, policy, obs, steps, candidates, deterministic, seed, disconnected) -> Actions:
+        if disconnected is not None and call_work(policy, obs.shape[0], steps, candidates, deterministic) > 64:
+            if await disconnected():
+                raise ClientGone("the client disconnected before its work started")
+        if self.batcher is not None:
+            return await self.batcher.act(policy, obs, steps, candidates, deterministic, seed)
+        u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
+        return await run_policy(policy, obs, u0, eps, steps, deterministic, heavy=self.heavy)
+
+
+def check_outputs(policy: OnnxPolicy, result: Actions, field: str, single: bool) -> None:
+    """Actions that are not finite or leave the box (extreme observations) are the client's
+    to see, naming the observation, never a 200."""
+    bad = ~np.isfinite(result.actions).all(axis=1) | ~np.isfinite(result.q_values)
+    bad |= ((result.actions < policy.low) | (result.actions > policy.high)).any(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        where = field if single else f"{field}.{row}"
+        raise InvalidInput(
+            "the policy gives no finite action inside the bounds for this observation (values far outside "
+            "what the model was trained on?)",
+            where,
+        )
 
 
 def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:

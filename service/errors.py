@@ -35,12 +35,22 @@ class UnsupportedMediaType(ServiceError):
     """A body in another encoding than the route reads."""
 
 
+class DeadlineExceeded(ServiceError):
+    """The request was still computing at its deadline (TRFP_REQUEST_TIMEOUT_S)."""
+
+
+class ClientGone(ServiceError):
+    """The client disconnected before its work started; nothing is computed for it."""
+
+
 HTTP_STATUS: dict[type[ServiceError], int] = {
     Unauthenticated: 401,
     UnknownModel: 404,
     UnsupportedMediaType: 415,
     InvalidInput: 422,
     OverLimit: 422,
+    ClientGone: 499,  # nginx's "client closed request": nobody reads it
+    DeadlineExceeded: 504,
 }
 
 

@@ -6,8 +6,12 @@ import json
 import logging
 import time
 import uuid
+from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
+from starlette.exceptions import HTTPException
+
+from service.auth import is_public, key_matches
 
 ACCESS_LOG = logging.getLogger("trfp.access")
 
@@ -58,49 +62,63 @@ async def _reject(send, status: int, message: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-class BodyLimit:
-    """Answers 413 for a request body over ``limit`` bytes, declared or streamed."""
+class BodyTooLarge(HTTPException):
+    """Raised from ``receive`` once more bytes arrived than the limit allows (answered 413)."""
 
-    def __init__(self, app, limit: int):
+    def __init__(self, limit: int):
+        super().__init__(413, f"the request body exceeds the limit of {limit} bytes (TRFP_MAX_BODY_BYTES)")
+
+
+class BodyLimit:
+    """413 for a request body over ``limit()`` bytes: a declared Content-Length over it is
+    refused before reading, and the bytes that really arrive are counted whatever the
+    headers say (a body sent chunked, or with both Content-Length and chunked encoding)."""
+
+    def __init__(self, app, limit: Callable[[], int]):
         self.app, self.limit = app, limit
 
     async def __call__(self, scope, receive, send):
-        """Check Content-Length first, then count the bytes as they arrive."""
+        """Refuse an over-long declared length; count the streamed bytes as the app reads them."""
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        limit = self.limit
-        message = f"the request body exceeds the limit of {limit} bytes (TRFP_MAX_BODY_BYTES)"
-        declared = None
+        limit = self.limit()
         for name, value in scope.get("headers", []):
-            if name == b"content-length" and value.isdigit():
-                declared = int(value)
-        if declared is not None:  # the server enforces the declared length
-            if declared > limit:
-                return await _reject(send, 413, message)
-            return await self.app(scope, receive, send)
-        # No Content-Length (chunked): read the body up to the limit, then replay it.
-        chunks, size = [], 0
-        while True:
+            if name == b"content-length" and value.isdigit() and int(value) > limit:
+                return await _reject(send, 413, BodyTooLarge(limit).detail)
+        received = 0
+
+        async def counted():
+            nonlocal received
             event = await receive()
-            if event["type"] != "http.request":
-                return  # the client went away
-            chunks.append(event.get("body", b""))
-            size += len(chunks[-1])
-            if size > limit:
-                return await _reject(send, 413, message)
-            if not event.get("more_body", False):
-                break
-        body = b"".join(chunks)
-        replayed = False
+            if event["type"] == "http.request":
+                received += len(event.get("body", b""))
+                if received > limit:
+                    raise BodyTooLarge(limit)
+            return event
 
-        async def replay():
-            nonlocal replayed
-            if not replayed:
-                replayed = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            return await receive()
+        await self.app(scope, counted, send)
 
-        await self.app(scope, replay, send)
+
+class AccessGate:
+    """With an API key set, every route but the health routes (and ``public_paths``) needs
+    the key, checked before a byte of the body is read: a request without it costs nothing."""
+
+    def __init__(self, app, api_key: str | None, public_paths: list[str]):
+        self.app, self.api_key, self.public_paths = app, api_key, public_paths
+
+    async def __call__(self, scope, receive, send):
+        """401 unless the path is public or the headers carry the key."""
+        if scope["type"] != "http" or self.api_key is None or is_public(scope["path"], self.public_paths):
+            return await self.app(scope, receive, send)
+        api_key = authorization = None
+        for name, value in scope.get("headers", []):
+            if name == b"x-api-key":
+                api_key = value.decode("latin-1")
+            elif name == b"authorization":
+                authorization = value.decode("latin-1")
+        if not key_matches(self.api_key, api_key, authorization):
+            return await _reject(send, 401, "missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+        await self.app(scope, receive, send)
 
 
 class Metrics:

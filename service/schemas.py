@@ -8,6 +8,10 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, model_
 
 # A JSON number that is finite; strings, booleans and nested lists are refused.
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+# Schema bounds far above any real model (the settings' max_batch and the card's obs_dim
+# are the real limits); the body limit keeps the parse itself small.
+MAX_VALUES_PER_OBSERVATION = 65_536
+MAX_OBSERVATIONS = 65_536
 
 
 class ActRequest(BaseModel):
@@ -20,8 +24,12 @@ class ActRequest(BaseModel):
         },
     )
 
-    observation: list[Number] | None = Field(None, description="one observation; give this or 'observations'")
-    observations: list[list[Number]] | None = Field(None, description="a batch of observations")
+    observation: list[Number] | None = Field(
+        None, max_length=MAX_VALUES_PER_OBSERVATION, description="one observation; give this or 'observations'"
+    )
+    observations: list[Annotated[list[Number], Field(max_length=MAX_VALUES_PER_OBSERVATION)]] | None = Field(
+        None, max_length=MAX_OBSERVATIONS, description="a batch of observations"
+    )
     model: str | None = Field(None, description="model name (default: the service's default model)")
     steps: StrictInt | None = Field(None, ge=1, description="K transport steps (default: the model's K)")
     candidates: StrictInt | None = Field(None, ge=1, description="N candidates scored by the critic (default 4)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import socket
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 # The models shipped with the repository: served with no configuration.
@@ -28,7 +28,28 @@ class Settings(BaseSettings):
     max_batch: int = Field(1024, ge=1, description="most observations in one /act request")
     max_steps: int = Field(32, ge=1, description="largest 'steps' a request may ask for")
     max_candidates: int = Field(64, ge=1, description="largest 'candidates' a request may ask for")
-    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="largest request body in bytes (413 past it)")
+    max_body_bytes: int | None = Field(
+        None,
+        ge=1024,
+        description="largest request body in bytes (413 past it); default: the largest valid request of the "
+        "loaded models (max_batch observations of the widest model as JSON, see service.limits)",
+    )
+    max_work: int = Field(
+        262_144,
+        ge=1,
+        description="most actor evaluations one request may cost (rows x candidates x evaluations per candidate)",
+    )
+    request_timeout_s: float = Field(
+        10.0, gt=0, description="a request still computing after this long is answered 504 and its work dropped"
+    )
+    heavy_concurrency: int = Field(
+        1, ge=1, description="calls of more than 64 actor evaluations running at once (others wait their turn)"
+    )
+    public_paths: list[str] = Field(
+        default_factory=list,
+        description="with a key set, paths open without it besides the health routes "
+        "(e.g. /metrics, /docs, /openapi.json; a trailing * matches a prefix)",
+    )
     batching: bool = Field(True, description="merge concurrent /act calls of one model and setting into one call")
     batch_max_rows: int = Field(
         64, ge=1, description="most observations in one merged call (a larger request runs alone)"
@@ -37,8 +58,19 @@ class Settings(BaseSettings):
         0, ge=0, le=1_000_000, description="hold a batch this long for more requests (0: a lone request never waits)"
     )
     access_log: bool = Field(True, description="one JSON line per request (request id, route, status, latency)")
-    api_key: SecretStr | None = Field(None, description="if set, /act needs this key (X-API-Key or Bearer)")
+    api_key: SecretStr | None = Field(
+        None, description="if set, every route but the health routes needs this key (X-API-Key or Bearer)"
+    )
     instance: str = Field(
         default_factory=socket.gethostname,
         description="named in every response's X-Trfp-Instance header (default: the host name)",
     )
+
+    @field_validator("api_key")
+    @classmethod
+    def _key_not_empty(cls, key: SecretStr | None) -> SecretStr | None:
+        # An empty TRFP_API_KEY would silently open the service (a compose file passing an
+        # unset variable does that): refuse it; leave the variable unset to run without a key.
+        if key is not None and not key.get_secret_value().strip():
+            raise ValueError("is empty; set a key, or leave TRFP_API_KEY unset to run without one")
+        return key

@@ -118,12 +118,15 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def serve(model_dir: Path, **env: str) -> Iterator[str]:
-    """A real ``uvicorn service.app:app`` on 127.0.0.1 serving ``model_dir``; yields its URL."""
+def serve(model_dir: Path, http: str = "auto", **env: str) -> Iterator[str]:
+    """A real ``uvicorn service.app:app`` on 127.0.0.1 serving ``model_dir``; yields its URL.
+
+    ``http`` picks uvicorn's HTTP parser (``h11``, ``httptools``, or ``auto``).
+    """
     port = free_port()
     environ = os.environ | {"TRFP_MODEL_DIR": str(model_dir)} | env
     proc = subprocess.Popen(
-        [PYTHON, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port", str(port)],
+        [PYTHON, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port", str(port), "--http", http],
         cwd=REPO,
         env=environ,
         stdout=subprocess.DEVNULL,

@@ -260,7 +260,16 @@ def test_reload_needs_the_api_key(model_dir, monkeypatch):
     with TestClient(app) as c:
         assert c.post("/models/reload").status_code == 401
         assert c.post("/models/reload", headers={"x-api-key": "k"}).status_code == 200
-        assert c.get("/metrics").status_code == 200  # metrics stay open
+        # With a key, only the health routes stay open unless TRFP_PUBLIC_PATHS opens more.
+        for path in ("/metrics", "/docs", "/openapi.json", "/models", "/v2"):
+            assert c.get(path).status_code == 401, path
+            assert c.get(path, headers={"x-api-key": "k"}).status_code == 200, path
+        for path in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"):
+            assert c.get(path).status_code == 200, path
+    monkeypatch.setenv("TRFP_PUBLIC_PATHS", '["/metrics", "/doc*"]')
+    with TestClient(create_app()) as c:
+        assert c.get("/metrics").status_code == 200 and c.get("/docs").status_code == 200
+        assert c.get("/openapi.json").status_code == 401
 
 
 def test_body_over_the_limit_gets_413_naming_it(model_dir, monkeypatch):

@@ -230,3 +230,21 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
         bad = run_module("training.baselines", *args, flag, value, "--out", str(tmp_path / "bad"))
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
         assert not (tmp_path / "bad").exists()
+
+
+def test_a_checkpoint_of_another_format_is_refused_with_one_line(tiny_run, tmp_path):
+    import shutil
+
+    from training.checkpoint import CHECKPOINT_FILE
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    state = torch.load(run / CHECKPOINT_FILE, weights_only=True)
+    torch.save(state | {"format": 2}, run / CHECKPOINT_FILE)
+    resumed = run_module("training.train", *TINY, "--seed", "0", "--out", str(run), "--resume")
+    assert resumed.returncode == 2 and "checkpoint format 2" in resumed.stderr and "Traceback" not in resumed.stderr
+    exported = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
+    assert exported.returncode == 2 and "checkpoint format 2" in exported.stderr
+    torch.save({k: v for k, v in state.items() if k != "buffer"}, run / CHECKPOINT_FILE)
+    missing = run_module("training.train", *TINY, "--seed", "0", "--out", str(run), "--resume")
+    assert missing.returncode == 2 and "lacks buffer" in missing.stderr

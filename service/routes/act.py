@@ -35,6 +35,8 @@ async def act(request: Request, body: ActRequest) -> Response:
         observations=lambda policy: observation_batch(policy, core.settings, rows, field, single),
         api_key=request.headers.get("x-api-key"),
         authorization=request.headers.get("authorization"),
+        disconnected=request.is_disconnected,
+        field=field,
     )
     result = done.result
     common = dict(
@@ -99,6 +101,8 @@ async def act_raw(
         observations=decode,
         api_key=request.headers.get("x-api-key"),
         authorization=request.headers.get("authorization"),
+        disconnected=request.is_disconnected,
+        field="body",
     )
     result = done.result
     payload = result.actions.astype("<f4", copy=False).tobytes() + result.q_values.astype("<f4", copy=False).tobytes()

@@ -14,11 +14,18 @@ def _core(request: Request) -> ActingCore:
     return request.app.state.core
 
 
+def public_card(policy) -> dict:
+    """A card as the API shows it: no training command (it names the run's paths)."""
+    card = policy.card.model_dump()
+    card["training"].pop("command", None)
+    return card
+
+
 @router.get("/models", response_model=ModelList)
 def list_models(request: Request) -> ModelList:
     """The loaded model cards, the default model, and refused folders with the reason."""
     registry = _core(request).registry
-    cards = [registry.models[name].card.model_dump() | {"name": name} for name in sorted(registry.models)]
+    cards = [public_card(registry.models[name]) | {"name": name} for name in sorted(registry.models)]
     return ModelList(default=registry.default, models=cards, refused=registry.refused)
 
 
@@ -36,4 +43,4 @@ def reload_models(request: Request) -> ModelList:
 def model_card(name: str, request: Request) -> dict:
     """One model card (``model.json``)."""
     name, policy = _core(request).find_model(name)
-    return policy.card.model_dump() | {"name": name}
+    return public_card(policy) | {"name": name}

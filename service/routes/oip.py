@@ -8,6 +8,7 @@ Existing KServe and Triton clients can call the policy unchanged: one input
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import numpy as np
@@ -17,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt
 
 from model_format.runtime import OnnxPolicy
 from service.core import ActingCore, observation_batch
-from service.errors import InvalidInput
+from service.errors import InvalidInput, OverLimit
 from service.schemas import ErrorBody
 from service.settings import Settings
 
@@ -38,7 +39,7 @@ class InferInput(BaseModel):
     """One input tensor; ``data`` is flat (row-major) or nested."""
 
     name: str
-    shape: list[StrictInt]
+    shape: list[StrictInt] = Field(max_length=8)
     datatype: Literal["FP32", "FP64"]
     data: list
 
@@ -75,21 +76,60 @@ def _core(request: Request) -> ActingCore:
     return request.app.state.core
 
 
+# Shape entries past this are refused before any product is formed (no int64 overflow).
+MAX_SHAPE_ENTRY = 1 << 20
+FP32_MAX = float(np.finfo(np.float32).max)
+
+
+def flat_numbers(data: list, limit: int) -> list[float]:
+    """``data`` flattened, each value checked to be a JSON number (no string, no boolean) that
+    a float64 holds; at most ``limit`` values are looked at."""
+    out: list[float] = []
+    stack = [iter(data)]
+    while stack:
+        for value in stack[-1]:
+            if isinstance(value, list):
+                stack.append(iter(value))
+                break
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise InvalidInput(
+                    f"data must be numbers only, got {type(value).__name__} {value!r:.40}", "inputs.0.data"
+                )
+            if isinstance(value, int) and abs(value) > FP32_MAX:
+                raise InvalidInput(f"an integer of {len(str(abs(value)))} digits is out of range", "inputs.0.data")
+            out.append(float(value))
+            if len(out) > limit:
+                raise OverLimit(f"data holds more than the {limit} values a request may carry", "inputs.0.data")
+        else:
+            stack.pop()
+    return out
+
+
 def tensor_observations(policy: OnnxPolicy, settings: Settings, tensor: InferInput) -> np.ndarray:
-    """The observations of the one input tensor, checked as ``/act`` checks its lists."""
+    """The observations of the one input tensor, checked as ``/act`` checks its lists: the
+    shape bounded and its product formed in Python ints, the data numbers only, and the
+    declared datatype honoured (FP32 data must fit a float32)."""
     if tensor.name != "observation":
         raise InvalidInput(f"the input is named 'observation', got {tensor.name!r}", "inputs.0.name")
-    try:
-        with np.errstate(over="ignore"):
-            data = np.asarray(tensor.data, dtype=np.float64).ravel()
-    except (ValueError, TypeError):
-        raise InvalidInput("data must be numbers (flat, or nested as the shape)", "inputs.0.data") from None
     shape = tensor.shape
-    if len(shape) not in (1, 2) or any(d < 0 for d in shape) or int(np.prod(shape)) != data.size:
-        raise InvalidInput(f"shape {shape} must be [B, obs_dim] or [obs_dim] and match the data", "inputs.0.shape")
-    rows = data.reshape(-1, shape[-1]) if shape[-1] > 0 else data.reshape(0, 0)
-    if rows.shape[0] == 0:
+    if len(shape) not in (1, 2) or any(d < 0 or d > MAX_SHAPE_ENTRY for d in shape):
+        raise InvalidInput(
+            f"shape {shape} must be [B, obs_dim] or [obs_dim], each entry 0..{MAX_SHAPE_ENTRY}", "inputs.0.shape"
+        )
+    size = math.prod(shape)
+    limit = settings.max_batch * policy.card.obs_dim
+    if size > limit:
+        raise OverLimit(f"shape {shape} holds {size} values; a request carries at most {limit}", "inputs.0.shape")
+    values = flat_numbers(tensor.data, limit)
+    if len(values) != size:
+        message = f"shape {shape} holds {size} values: it does not match the data ({len(values)} values)"
+        raise InvalidInput(message, "inputs.0.shape")
+    data = np.asarray(values, dtype=np.float64)
+    if tensor.datatype == "FP32" and not (np.abs(data) <= FP32_MAX).all():
+        raise InvalidInput("FP32 data must be finite float32 numbers (|x| < 3.4e38)", "inputs.0.data")
+    if shape[-1] == 0 or size == 0:
         raise InvalidInput("the input holds no observation", "inputs.0.data")
+    rows = data.reshape(-1, shape[-1])
     return observation_batch(policy, settings, rows.tolist(), "inputs.0.data", single=len(shape) == 1)
 
 
@@ -158,6 +198,8 @@ async def infer(request: Request, name: str, body: InferRequest) -> InferRespons
         observations=lambda policy: tensor_observations(policy, core.settings, body.inputs[0]),
         api_key=request.headers.get("x-api-key"),
         authorization=request.headers.get("authorization"),
+        disconnected=request.is_disconnected,
+        field="inputs.0.data",
     )
     result, batch = done.result, done.obs.shape[0]
     return InferResponse(

@@ -1,0 +1,317 @@
+"""The service against hostile clients: one test (or more) per class of attack."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+
+from tests.conftest import REPO, post, serve
+
+MODEL = "MultiGoal-v0"
+
+
+def _app(monkeypatch, model_dir, **env):
+    from service.app import create_app
+
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    return create_app()
+
+
+# -- Body limit bypass: the bytes that arrive are counted, whatever the headers say.
+
+
+def _raw_http(port: int, head: bytes, body_chunks: list[bytes]) -> bytes:
+    with socket.create_connection(("127.0.0.1", port), timeout=20) as sock:
+        sock.sendall(head)
+        try:
+            for chunk in body_chunks:
+                sock.sendall(chunk)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the server answered and closed early: what we want
+        return sock.recv(65536)
+
+
+@pytest.mark.parametrize("parser", ["h11", "httptools"])
+def test_a_chunked_body_with_a_small_content_length_is_counted(model_dir, parser):
+    body = json.dumps({"observations": [[0.0, 0.0]] * 2000}).encode()  # ~26 KB against a 4 KB limit
+    chunked = [b"%x\r\n%s\r\n" % (len(body[i : i + 4096]), body[i : i + 4096]) for i in range(0, len(body), 4096)]
+    with serve(model_dir, parser, TRFP_MAX_BODY_BYTES="4096", TRFP_MAX_BATCH="4096") as url:
+        port = int(url.rsplit(":", 1)[1])
+        head = (
+            b"POST /act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"Content-Length: 10\r\nTransfer-Encoding: chunked\r\n\r\n"
+        )
+        reply = _raw_http(port, head, [*chunked, b"0\r\n\r\n"])
+    status = int(reply.split(b" ", 2)[1])
+    assert status in (400, 413), reply[:300]  # never parsed as a request (was 200)
+
+
+# -- Work before the key: the key is checked before a byte of the body is read.
+
+
+def test_the_key_is_checked_before_the_body_is_read(model_dir, monkeypatch):
+    app = _app(monkeypatch, model_dir, TRFP_API_KEY="k")
+    reads, sent = [], []
+
+    async def receive():
+        reads.append(1)
+        return {"type": "http.request", "body": b"[" * 65536, "more_body": True}
+
+    async def send(message):
+        sent.append(message)
+
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/act",
+        "raw_path": b"/act",
+        "query_string": b"",
+        "headers": [(b"content-type", b"application/json"), (b"content-length", b"100000")],
+        "client": ("127.0.0.1", 1),
+        "server": ("127.0.0.1", 80),
+        "app": app,
+    }
+    asyncio.run(app(scope, receive, send))
+    assert sent[0]["status"] == 401 and reads == []
+
+
+def test_the_default_body_limit_is_the_largest_valid_request(model_dir, monkeypatch):
+    shutil.copytree(REPO / "models" / "Walker2d-v5", model_dir / "Walker2d-v5")
+    with TestClient(_app(monkeypatch, model_dir)) as c:
+        widest = [-1.2345678901234567e-30] * 17
+        ok = c.post("/act", json={"model": "Walker2d-v5", "observations": [widest] * 1024, "steps": 1})
+        assert ok.status_code == 200, ok.text[:200]  # the largest valid request fits
+        over = c.post("/act", content=b" " * 1_000_000, headers={"content-type": "application/json"})
+        assert over.status_code == 413 and "TRFP_MAX_BODY_BYTES" in over.json()["error"]  # 16 MB used to pass
+
+
+def test_lists_are_bounded_in_the_schema(model_dir, monkeypatch):
+    with TestClient(_app(monkeypatch, model_dir, TRFP_MAX_BODY_BYTES=str(10**7))) as c:
+        r = post(c, observation=[0.0] * 70_000)
+        assert r.status_code == 422 and "at most 65536" in r.json()["error"]
+
+
+# -- An empty key is a configuration error; no key is allowed, loudly.
+
+
+def test_an_empty_key_is_refused_and_no_key_is_logged(model_dir, monkeypatch, caplog):
+    from service.settings import Settings
+
+    with pytest.raises(ValidationError, match="empty"):
+        Settings(api_key="")
+    with pytest.raises(ValidationError, match="empty"):
+        Settings(api_key="   ")
+    proc = subprocess.run(
+        [sys.executable, "-m", "uvicorn", "service.app:app", "--port", "0"],
+        cwd=REPO,
+        env={"PATH": "/usr/bin:/bin", "TRFP_API_KEY": ""},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode != 0 and "TRFP_API_KEY" in proc.stdout + proc.stderr
+    with caplog.at_level("WARNING", logger="trfp.service"), TestClient(_app(monkeypatch, model_dir)):
+        pass
+    assert "TRFP_API_KEY is not set" in caplog.text
+
+
+def test_compose_never_passes_an_empty_key():
+    compose = (REPO / "docker" / "compose.yaml").read_text()
+    assert "TRFP_API_KEY:-}" not in compose and "${TRFP_API_KEY:?" in compose
+
+
+# -- The OIP route validates its tensors the way /act validates observations.
+
+
+@pytest.mark.parametrize(
+    "tensor, status, words",
+    [
+        ({"shape": [1, 2], "datatype": "FP32", "data": [10**400, 0]}, 422, "out of range"),
+        ({"shape": [2**62, 2**62], "datatype": "FP32", "data": [0, 0]}, 422, "shape"),
+        ({"shape": [1, 2], "datatype": "FP32", "data": ["1.0", 0]}, 422, "numbers only"),
+        ({"shape": [1, 2], "datatype": "FP32", "data": [True, 0]}, 422, "numbers only"),
+        ({"shape": [1, 2], "datatype": "FP32", "data": [1e39, 0]}, 422, "float32"),
+        ({"shape": [1, 2], "datatype": "INT64", "data": [1, 0]}, 422, "datatype"),
+        ({"shape": [1, 2, 3, 4, 5, 6, 7, 8, 9], "datatype": "FP32", "data": [0]}, 422, "shape"),
+    ],
+)
+def test_bad_oip_tensors_get_a_4xx(client, tensor, status, words):
+    body = {"inputs": [{"name": "observation", **tensor}]}
+    r = client.post(f"/v2/models/{MODEL}/infer", json=body)
+    assert r.status_code == status and words in r.json()["error"], r.text
+
+
+# -- Unbounded work: a work limit, a deadline, and heavy work bounded.
+
+
+def test_work_over_the_limit_is_refused_naming_it(model_dir, monkeypatch):
+    with TestClient(_app(monkeypatch, model_dir, TRFP_MAX_WORK="1000")) as c:
+        r = post(c, observations=[[0.0, 0.0]] * 100, steps=4, candidates=4)  # 100 x 4 x 7 = 2800
+        assert r.status_code == 422 and "TRFP_MAX_WORK" in r.json()["error"] and "2800" in r.json()["error"]
+        assert post(c, observations=[[0.0, 0.0]] * 10, steps=4, candidates=4).status_code == 200  # 280
+
+
+def test_a_request_past_its_deadline_gets_504(model_dir, monkeypatch):
+    env = {"TRFP_REQUEST_TIMEOUT_S": "0.001", "TRFP_MAX_WORK": "100000000", "TRFP_MAX_BATCH": "1024"}
+    with TestClient(_app(monkeypatch, model_dir, **env)) as c:
+        r = post(c, observations=[[0.1, 0.2]] * 1024, steps=32, candidates=16, deterministic=False)
+        assert r.status_code == 504 and "TRFP_REQUEST_TIMEOUT_S" in r.json()["error"]
+        assert post(c, observation=[0.0, 0.0], steps=1).status_code == 200  # cheap requests still answer
+
+
+def test_health_checks_answer_while_the_heaviest_allowed_request_runs(model_dir):
+    # The heaviest request the default limits allow (max_work actor evaluations, stochastic)
+    # runs in a worker thread; health checks must keep answering meanwhile, not after it.
+    heavy = {"observations": [[0.1, 0.2]] * 1024, "steps": 32, "candidates": 4, "deterministic": False}
+    with serve(model_dir) as url:
+        done = {}
+
+        def run_heavy():
+            started = time.perf_counter()
+            done["status"] = httpx.post(f"{url}/act", json=heavy, timeout=120).status_code
+            done["seconds"] = time.perf_counter() - started
+            done["at"] = time.perf_counter()
+
+        thread = threading.Thread(target=run_heavy)
+        thread.start()
+        time.sleep(0.2)
+        answered = []
+        with httpx.Client(base_url=url, timeout=10) as http:
+            while thread.is_alive() and len(answered) < 50:
+                r = http.get("/healthz")
+                answered.append((r.status_code, time.perf_counter()))
+                time.sleep(0.02)
+        thread.join()
+    assert done["status"] == 200
+    during = [t for status, t in answered if status == 200 and t < done["at"]]
+    assert len(during) >= 3, (len(during), done)  # answered while the heavy request was still running
+
+
+# -- Reloads never drop a live model; they run one at a time.
+
+
+def test_reload_keeps_models_caught_mid_copy_and_when_the_dir_vanishes(model_dir, monkeypatch):
+    with TestClient(_app(monkeypatch, model_dir)) as c:
+        card = model_dir / MODEL / "model.json"
+        saved = card.read_bytes()
+        card.unlink()  # a folder being rewritten, caught without its card
+        assert MODEL in [m["name"] for m in c.post("/models/reload").json()["models"]]
+        assert post(c, observation=[0.0, 0.0]).status_code == 200
+        card.write_bytes(saved)
+        moved = model_dir.with_name("elsewhere")
+        model_dir.rename(moved)  # the whole model dir gone for a moment
+        assert post(c, observation=[0.0, 0.0]).status_code == 200
+        c.post("/models/reload")
+        assert post(c, observation=[0.0, 0.0]).status_code == 200
+        moved.rename(model_dir)
+        shutil.rmtree(model_dir / MODEL)  # really gone: dropped
+        assert c.post("/models/reload").json()["models"] == []
+
+
+def test_reloads_run_one_at_a_time(model_dir):
+    from service.registry import ModelRegistry
+
+    registry = ModelRegistry(model_dir, 1, MODEL)
+    running, most = [0], [0]
+    original = registry._load_all
+
+    def slow():
+        running[0] += 1
+        most[0] = max(most[0], running[0])
+        time.sleep(0.05)
+        original()
+        running[0] -= 1
+
+    registry._load_all = slow
+    threads = [threading.Thread(target=registry.load_all) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert most[0] == 1 and MODEL in registry.models
+
+
+# -- Cards are checked at load, with the reason; no symlink leads out of the model dir.
+
+
+def _variant(model_dir, name: str, edit) -> None:
+    shutil.copytree(model_dir / MODEL, model_dir / name)
+    card = json.loads((model_dir / name / "model.json").read_text())
+    edit(card)
+    (model_dir / name / "model.json").write_text(json.dumps(card))
+
+
+def test_bad_cards_are_refused_at_load_with_the_reason(model_dir, monkeypatch, tmp_path):
+    _variant(model_dir, "wrong-obs-dim", lambda c: c.update(obs_dim=3))
+    _variant(model_dir, "infinite-bounds", lambda c: c["action"].update(high=[float("inf"), 1.0]))
+    _variant(model_dir, "too-many-steps", lambda c: c["sampler"].update(steps=8))
+    shutil.copytree(model_dir / MODEL, model_dir / "modèle")
+    outside = tmp_path / "outside"
+    shutil.copytree(model_dir / MODEL, outside)
+    (model_dir / "linked").symlink_to(outside)
+    with TestClient(_app(monkeypatch, model_dir, TRFP_MAX_STEPS="4")) as c:
+        listing = c.get("/models").json()
+        assert [m["name"] for m in listing["models"]] == [MODEL]
+        refused = listing["refused"]
+        assert "test inference" in refused["wrong-obs-dim"]
+        assert "finite" in refused["infinite-bounds"]
+        assert "TRFP_MAX_STEPS" in refused["too-many-steps"]
+        assert "ASCII" in refused["modèle"]
+        assert "symlink" in refused["linked"]
+
+
+# -- Non-finite outputs are an error the client sees, naming the row.
+
+
+def test_non_finite_actions_are_a_422_naming_the_observation(client):
+    r = post(client, observations=[[0.0, 0.0], [3e38, 3e38]], steps=1)
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "observations.1", r.text
+    r = post(client, observation=[3e38, 3e38], deterministic=False)
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "observation"
+    raw = np.array([[0, 0], [3e38, 3e38]], np.float32).tobytes()
+    r = client.post("/act/raw", content=raw, headers={"content-type": "application/octet-stream"})
+    assert r.status_code == 422 and "body" in r.json()["error"]
+
+
+# -- What is public: no server path, no training command.
+
+
+def test_no_response_shows_a_server_path_or_the_training_command(model_dir, monkeypatch):
+    (model_dir / "broken").mkdir()
+    (model_dir / "broken" / "model.json").write_text("{")
+    with TestClient(_app(monkeypatch, model_dir)) as c:
+        listing = c.get("/models")
+        card = c.get(f"/models/{MODEL}").json()
+    assert str(model_dir) not in listing.text and "broken" in listing.json()["refused"]
+    assert "command" not in card["training"] and "python -m training.train" not in listing.text
+
+
+# -- Slow clients and the deployment.
+
+
+def test_the_deployment_bounds_slow_clients_and_drops_privileges():
+    nginx = (REPO / "docker" / "nginx.conf.template").read_text()
+    for directive in ("server_tokens off", "limit_conn ", "limit_req ", "client_header_timeout", "client_body_timeout"):
+        assert directive in nginx, directive
+    compose = (REPO / "docker" / "compose.yaml").read_text()
+    for key in ("read_only: true", "no-new-privileges", "cap_drop", "mem_limit", "pids_limit", "cpus", "/readyz"):
+        assert key in compose, key
+    dockerfile = (REPO / "docker" / "Dockerfile").read_text()
+    assert "--timeout-keep-alive" in dockerfile and "uvicorn[standard]" in (REPO / "pyproject.toml").read_text()
