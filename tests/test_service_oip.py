@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
+import httpx
 import numpy as np
+import pytest
 
 from tests.conftest import post
 
@@ -43,3 +47,94 @@ def test_open_inference_protocol_v2(client):
         r = client.post(f"/v2/models/{MODEL}/infer", json=broken)
         assert r.status_code == 422 and words in r.json()["error"], (bad, r.text)
     assert client.post("/v2/models/nope/infer", json=body).status_code == 404
+
+
+def test_tritonclient_http_infers_unchanged_in_json_and_binary(live_server):
+    tritonclient = pytest.importorskip("tritonclient.http")
+    obs = np.array([[0.1, 0.2], [0.3, -0.4], [1.0, 2.0]], np.float32)
+    with httpx.Client(base_url=live_server) as http:
+        same = http.post("/act", json={"observations": obs.tolist(), "steps": 1, "seed": 5}).json()
+    client = tritonclient.InferenceServerClient(live_server.removeprefix("http://"))
+    assert client.is_server_live() and client.is_server_ready() and client.is_model_ready(MODEL)
+    assert client.get_model_metadata(MODEL)["inputs"][0]["shape"] == [-1, 2]
+    for binary in (False, True):
+        tensor = tritonclient.InferInput("observation", list(obs.shape), "FP32")
+        tensor.set_data_from_numpy(obs, binary_data=binary)
+        outputs = [tritonclient.InferRequestedOutput(n, binary_data=binary) for n in ("action", "q_value")]
+        result = client.infer(MODEL, [tensor], outputs=outputs, request_id="r7", parameters={"steps": 1, "seed": 5})
+        np.testing.assert_allclose(result.as_numpy("action"), same["actions"], atol=1e-6)
+        np.testing.assert_allclose(result.as_numpy("q_value"), same["q_values"], rtol=1e-5, atol=1e-5)
+        assert result.get_response()["id"] == "r7"
+    # Only the outputs asked for; the default (no outputs) is both, binary with set_data_from_numpy's default.
+    tensor = tritonclient.InferInput("observation", list(obs.shape), "FP32")
+    tensor.set_data_from_numpy(obs)
+    only = client.infer(MODEL, [tensor], outputs=[tritonclient.InferRequestedOutput("q_value")])
+    assert only.as_numpy("action") is None and only.as_numpy("q_value").shape == (3,)
+    both = client.infer(MODEL, [tensor])
+    assert both.as_numpy("action").shape == (3, 2)
+
+
+def _binary_body(header: dict, payload: bytes) -> tuple[bytes, dict]:
+    head = json.dumps(header).encode()
+    return head + payload, {"inference-header-content-length": str(len(head))}
+
+
+@pytest.mark.parametrize(
+    "header, payload, length, words",
+    [
+        (
+            {"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 12}},
+            b"\0" * 12,
+            None,
+            "needs 8 bytes",
+        ),
+        (
+            {"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}},
+            b"\0" * 4,
+            None,
+            "4 bytes follow",
+        ),
+        ({"shape": [1, 2], "datatype": "FP32"}, b"\0" * 8, None, "no binary_data_size"),
+        (
+            {"shape": [1, 2], "datatype": "FP32", "data": [0, 0], "parameters": {"binary_data_size": 8}},
+            b"\0" * 8,
+            None,
+            "not both",
+        ),
+        (
+            {"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}},
+            b"\0" * 8,
+            "999999",
+            "within the body",
+        ),
+        ({"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}}, b"\0" * 8, "ten", "byte count"),
+        (
+            {"shape": [1, 2], "datatype": "FP64", "parameters": {"binary_data_size": 8}},
+            b"\0" * 8,
+            None,
+            "needs 16 bytes",
+        ),
+        (
+            {"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}},
+            np.array([np.nan, 0], "<f4").tobytes(),
+            None,
+            "finite",
+        ),
+    ],
+)
+def test_bad_binary_tensors_get_a_clear_422(client, header, payload, length, words):
+    body, headers = _binary_body({"inputs": [{"name": "observation", **header}]}, payload)
+    if length is not None:
+        headers["inference-header-content-length"] = length
+    r = client.post(f"/v2/models/{MODEL}/infer", content=body, headers=headers)
+    assert r.status_code == 422 and words in r.json()["error"], r.text
+
+
+def test_json_without_a_content_type_and_unknown_outputs(client):
+    body = {"inputs": [{"name": "observation", "shape": [2], "datatype": "FP32", "data": [0.0, 0.0]}]}
+    r = client.post(f"/v2/models/{MODEL}/infer", content=json.dumps(body).encode())  # no content-type
+    assert r.status_code == 200 and r.json()["outputs"][0]["shape"] == [1, 2]
+    r = client.post(f"/v2/models/{MODEL}/infer", json=body | {"outputs": [{"name": "velocity"}]})
+    assert r.status_code == 422 and "outputs.0.name" in r.json()["error"]
+    r = client.post(f"/v2/models/{MODEL}/infer", content=b"{not json")
+    assert r.status_code == 422
