@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episode
 
     policy = OnnxPolicy(folder)
     env = make_env(policy.card.env_id)
+    max_steps = env.spec.max_episode_steps if env.spec else None  # episodes that reach it "survive"
     rows = []
     for k in steps:
         for n in candidates:
@@ -39,9 +41,12 @@ def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episode
             results = run_episodes(env, act, episodes, seed + EVAL_SEED_OFFSET)
             returns = np.array([r.ret for r in results])
             nfe = policy.act(np.zeros((1, policy.card.obs_dim), np.float32), k, n).nfe
-            rows.append(
-                {"steps": k, "candidates": n, "nfe": nfe, "mean": float(returns.mean()), "std": float(returns.std())}
-            )
+            row = {"steps": k, "candidates": n, "nfe": nfe, "mean": float(returns.mean()), "std": float(returns.std())}
+            row["full_length"] = float(np.mean([r.length >= max_steps for r in results])) if max_steps else None
+            if any(r.goal >= 0 for r in results) or policy.card.env_id == "MultiGoal-v0":
+                counts = Counter(r.goal for r in results)  # MultiGoal-v0: visits per goal, -1 = none
+                row["goals"] = {str(g): counts.get(g, 0) for g in range(4)} | {"none": counts.get(-1, 0)}
+            rows.append(row)
     env.close()
     return rows
 
@@ -73,7 +78,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"{args.model} over {args.episodes} episodes (tail dropped)")
     for r in rows:
-        print(f"  K={r['steps']} N={r['candidates']:<3} NFE {r['nfe']:<4} return {r['mean']:.1f} +- {r['std']:.1f}")
+        line = f"  K={r['steps']} N={r['candidates']:<3} NFE {r['nfe']:<4} return {r['mean']:.1f} +- {r['std']:.1f}"
+        if r["full_length"] is not None:
+            line += f", {100 * r['full_length']:.0f}% of episodes reach the time limit"
+        if "goals" in r:
+            line += ", goals " + " ".join(f"{g}:{c}" for g, c in r["goals"].items())
+        print(line)
     return 0
 
 
