@@ -13,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q $(TORCH)
-	$(VENV)/bin/pip install -q -e '.[train,serve,client,dev]'
+	$(VENV)/bin/pip install -q -e '.[train,serve,client,dev,sweep]'
 	touch $@
 
 $(SERVE_VENV)/.installed: pyproject.toml

@@ -24,6 +24,10 @@ from training.protocols import PROTOCOLS
 
 
 def _label(run: Path) -> str:
+    trial_path = run / "trial.json"  # a trial of training.sweep: grouped by task and variant
+    if trial_path.exists():
+        trial = json.loads(trial_path.read_text())
+        return f"{trial['task']} {trial['variant']}"
     config_path = run / CONFIG_FILE
     if not config_path.exists():
         return run.name
@@ -44,10 +48,23 @@ def _label(run: Path) -> str:
     return config["env"] + " TRFP" + (f" ({', '.join(extras)})" if extras else "")
 
 
+def expand_sweeps(runs: list[Path]) -> list[Path]:
+    """Run folders, with a sweep folder (``sweep-NAME.json``) replaced by its trials that have metrics."""
+    out: list[Path] = []
+    for run in runs:
+        sweeps = sorted(run.glob("sweep-*.json")) if run.is_dir() else []
+        if not sweeps:
+            out.append(run)
+        for sweep in sweeps:
+            trials = json.loads(sweep.read_text())["trials"]
+            out += [Path(t["folder"]) for t in trials if (Path(t["folder"]) / METRICS_FILE).exists()]
+    return list(dict.fromkeys(out))
+
+
 def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
     """Curves grouped by label: each run gives step and per-protocol mean returns."""
     groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
-    for run in runs:
+    for run in expand_sweeps(runs):
         folder = run.parent if run.name == METRICS_FILE else run
         rows = read_metrics(folder)
         if not rows:

@@ -1,0 +1,100 @@
+"""Sweeps on local Ray: a tiny grid run, interrupted, resumed, and tabulated; bad sweep files."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+
+from tests.conftest import PYTHON, REPO, run_module
+from training.metrics import read_metrics
+
+pytest.importorskip("ray")
+
+TINY_SWEEP = """
+name = "tiny"
+tasks = ["MultiGoal-v0"]
+seeds = [0, 1]
+[config]
+steps = 600
+learning_starts = 100
+eval_every = 300
+eval_episodes = 2
+hidden_sizes = [32, 32]
+batch_size = 32
+checkpoint_every = 100
+[variants.shared]
+prefix_network = "shared"
+[variants.separate]
+prefix_network = "separate"
+"""
+
+
+def _statuses(storage) -> dict[str, str]:
+    out = {}
+    for trial in storage.glob("*/trial.json"):
+        out[trial.parent.name] = json.loads(trial.read_text())["status"]
+    return out
+
+
+def test_a_tiny_sweep_interrupted_and_resumed_finishes_every_trial_once(tmp_path):
+    sweep, storage = tmp_path / "tiny.toml", tmp_path / "storage"
+    sweep.write_text(TINY_SWEEP)
+    args = ["-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1"]
+    first = subprocess.Popen([PYTHON, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and first.poll() is None and "running" not in _statuses(storage).values():
+        time.sleep(0.5)
+    first.send_signal(signal.SIGTERM)
+    first.communicate(timeout=120)
+    again = subprocess.run([PYTHON, *args], cwd=REPO, capture_output=True, text=True, timeout=400)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "4 of 4 trials finished" in again.stdout
+    assert set(_statuses(storage).values()) == {"finished"}
+    for name in (
+        "MultiGoal-v0-shared-s0",
+        "MultiGoal-v0-shared-s1",
+        "MultiGoal-v0-separate-s0",
+        "MultiGoal-v0-separate-s1",
+    ):
+        assert [int(r["step"]) for r in read_metrics(storage / name)] == [300, 600], name
+    third = subprocess.run([PYTHON, *args], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert third.returncode == 0 and "4 finished already" in third.stdout  # finished trials are skipped
+    table = run_module("training.plot", str(storage), "--table", check=True).stdout
+    assert "| MultiGoal-v0 shared | 2 |" in table and "| MultiGoal-v0 separate | 2 |" in table
+
+
+def test_dry_run_lists_the_trials_with_overrides(tmp_path):
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(TINY_SWEEP)
+    proc = run_module(
+        "training.sweep", str(sweep), "--storage", str(tmp_path / "s"), "--dry-run", "--set", "steps=50",
+        "--set", "hidden_sizes=[8, 8]", check=True,
+    )  # fmt: skip
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 4 and all("--steps 50" in line and "--hidden-sizes 8 8" in line for line in lines)
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda s: s.replace("eval_episodes = 2", "eval_episodez = 2"), "unknown field 'eval_episodez'"),
+        (lambda s: s.replace('tasks = ["MultiGoal-v0"]', 'tasks = ["NoSuchEnv-v9"]'), "unknown env 'NoSuchEnv-v9'"),
+        (lambda s: s.replace("seeds = [0, 1]", "seeds = []"), "the grid is empty"),
+        (lambda s: s.replace('prefix_network = "separate"', 'prefix_network = "separate"\ntail_steps = 0'), "tail"),
+        (lambda s: s + "\n[variants.x]\nmethod = 'ppo'\n", "method must be"),
+        (lambda s: "not toml [", "not valid TOML"),
+    ],
+)
+def test_a_bad_sweep_file_is_refused_before_anything_starts(tmp_path, edit, words):
+    sweep, storage = tmp_path / "bad.toml", tmp_path / "storage"
+    sweep.write_text(edit(TINY_SWEEP))
+    proc = run_module("training.sweep", str(sweep), "--storage", str(storage))
+    assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not storage.exists()
+    bad_set = run_module("training.sweep", str(tmp_path / "bad.toml"), "--set", "stepz=3")
+    assert bad_set.returncode == 2

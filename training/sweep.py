@@ -1,0 +1,342 @@
+"""Sweeps on Ray: tasks x variants x seeds, each trial one resumable training run.
+
+    python -m training.sweep SWEEP.toml [--address local|auto|ray://HOST:PORT] [--storage DIR]
+                             [--dry-run] [--set FIELD=VALUE ...]
+
+A sweep file (TOML) names the grid:
+
+    name = "decoupled-prefix"
+    tasks = ["Hopper-v5", "HalfCheetah-v5"]
+    seeds = [0, 1, 2]
+    [config]                        # TrainConfig fields of every trial: budget, evaluation
+    steps = 100000
+    eval_every = 10000
+    eval_episodes = 20
+    [variants.shared]               # one table per variant: the fields it changes
+    prefix_network = "shared"
+    [variants.sac]
+    method = "sac"                  # Stable-Baselines3 SAC (training.baselines) instead
+    tasks = ["Hopper-v5"]           # optional: the variant runs on these tasks only
+
+Every combination is one trial: ``python -m training.train ... --resume`` (or
+``training.baselines``) in its own folder ``STORAGE/TASK-VARIANT-sSEED`` with one torch
+thread per CPU Ray gives it. Trials are Ray core tasks (``num_cpus=1``): each is a long,
+self-checkpointing subprocess, so nothing of Ray Tune's search or schedulers is needed, and
+a task Ray retries after a node failure resumes from the trial's checkpoint. Starting the
+same command again continues unfinished trials and skips finished ones (``trial.json``);
+a failed trial is reported with its last log lines and does not stop the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomllib
+
+from envs import UsageError
+from training.config import TrainConfig, check_flags
+from training.metrics import read_metrics
+
+TRIAL_FILE = "trial.json"  # a trial's identity and status, in its folder
+SWEEP_FILE = "sweep-{name}.json"  # the sweep's trials, in the storage folder (sweeps may share one)
+LOG_FILE = "log.txt"
+SAC_FIELDS = ("env", "steps", "seed", "hidden_sizes", "batch_size", "learning_starts", "eval_every", "eval_episodes")
+
+
+@dataclass
+class Trial:
+    """One run of the grid."""
+
+    task: str
+    variant: str
+    seed: int
+    method: str  # "trfp" or "sac"
+    config: dict  # TrainConfig fields (all of them for TRFP)
+    folder: str = ""
+
+    @property
+    def name(self) -> str:
+        """``TASK-VARIANT-sSEED``: the folder name under the storage."""
+        return f"{self.task}-{self.variant}-s{self.seed}"
+
+    def command(self) -> list[str]:
+        """The trainer's command line (resumable) for this trial."""
+        if self.method == "sac":
+            args = ["-m", "training.baselines", "--resume", "--threads", "1", "--out", self.folder]
+            for key in SAC_FIELDS:
+                value = self.config[key]
+                flag = "--" + key.replace("_", "-")
+                args += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]
+            return args
+        args = ["-m", "training.train", "--resume", "--out", self.folder]
+        defaults = TrainConfig().to_dict()
+        for f in dataclasses.fields(TrainConfig):
+            value = self.config[f.name]
+            if f.name == "threads":
+                value = 1
+            explicit = f.name in ("env", "seed", "steps", "threads")  # always on the line, whatever the defaults
+            if not explicit and (value == defaults[f.name] or value is None):
+                continue
+            flag = "--" + f.name.replace("_", "-")
+            if isinstance(value, bool):
+                args.append(flag if value else "--no-" + f.name.replace("_", "-"))
+            elif isinstance(value, list | tuple):
+                args += [flag, *map(str, value)]
+            else:
+                args += [flag, str(value)]
+        return args
+
+
+@dataclass
+class Sweep:
+    """A sweep file, checked."""
+
+    name: str
+    trials: list[Trial] = field(default_factory=list)
+
+
+def parse_value(text: str):
+    """``--set`` values: JSON where it parses (300, [32, 32], true), else the string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def load_sweep(path: Path, overrides: dict) -> Sweep:
+    """Read and check a sweep file; every problem is one UsageError naming it."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(f"no sweep file {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{path} is not valid TOML ({exc})") from None
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown_top = set(data) - {"name", "tasks", "seeds", "config", "variants"}
+    if unknown_top:
+        raise UsageError(
+            f"{path}: unknown key {sorted(unknown_top)[0]!r} (expected name, tasks, seeds, config, variants)"
+        )
+    tasks, seeds = data.get("tasks", []), data.get("seeds", [])
+    variants = data.get("variants", {"default": {}})
+    check_flags(
+        [
+            (isinstance(tasks, list) and len(tasks) > 0, f"{path}: the grid is empty: 'tasks' names no task"),
+            (isinstance(seeds, list) and len(seeds) > 0, f"{path}: the grid is empty: 'seeds' names no seed"),
+            (all(isinstance(s, int) and s >= 0 for s in seeds), f"{path}: seeds must be integers >= 0"),
+            (isinstance(variants, dict) and len(variants) > 0, f"{path}: the grid is empty: no variant"),
+        ],
+        UsageError,
+    )
+    for where, fields in [("config", data.get("config", {})), *((f"variants.{k}", v) for k, v in variants.items())]:
+        bad = set(fields) - known - ({"method", "tasks"} if where.startswith("variants.") else set())
+        if bad:
+            raise UsageError(f"{path}: [{where}] has unknown field {sorted(bad)[0]!r} (TrainConfig fields, see --help)")
+    bad = set(overrides) - known
+    if bad:
+        raise UsageError(f"--set {sorted(bad)[0]}: not a TrainConfig field")
+    check_envs(path, tasks)
+    sweep = Sweep(data.get("name", path.stem))
+    for variant, fields in variants.items():
+        fields = dict(fields)
+        method = fields.pop("method", "trfp")
+        if method not in ("trfp", "sac"):
+            raise UsageError(f"{path}: [variants.{variant}] method must be 'trfp' or 'sac', got {method!r}")
+        only = fields.pop("tasks", tasks)
+        if set(only) - set(tasks):
+            raise UsageError(f"{path}: [variants.{variant}] tasks {sorted(set(only) - set(tasks))} are not in 'tasks'")
+        for task in only:
+            for seed in seeds:
+                values = (
+                    TrainConfig().to_dict() | data.get("config", {}) | fields | overrides | {"env": task, "seed": seed}
+                )
+                try:
+                    config = TrainConfig.from_dict(values)
+                    config.validate()
+                except (TypeError, ValueError) as exc:
+                    raise UsageError(f"{path}: trial {task}-{variant}-s{seed}: {exc}") from None
+                sweep.trials.append(Trial(task, variant, seed, method, config.to_dict()))
+    return sweep
+
+
+def check_envs(path: Path, tasks: list[str]) -> None:
+    """Refuse an unknown env id before anything starts."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers MultiGoal-v0)
+
+    for task in tasks:
+        try:
+            gym.spec(task)
+        except gym.error.Error as exc:
+            raise UsageError(f"{path}: unknown env {task!r} ({exc})") from None
+
+
+def trial_status(folder: Path) -> str:
+    """``finished``, ``failed``, ``running`` (or interrupted), or ``pending``."""
+    try:
+        return json.loads((folder / TRIAL_FILE).read_text())["status"]
+    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+        return "pending"
+
+
+def _trial_process_setup() -> None:
+    """In the trainer's process: SIGTERM (and so a checkpoint) if its Ray worker dies, and
+    the normal priority back. Ray runs its workers at niceness 15, which a trial would
+    inherit: measured here beside other jobs, a 10 s run took 239 s."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except OSError:  # lowering niceness needs CAP_SYS_NICE; then the trial keeps Ray's
+        pass
+
+
+def run_trial(trial: Trial, repo: str) -> dict:
+    """Run one trial to the end (resuming it); returns its status and last log lines."""
+    folder = Path(trial.folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    record = dataclasses.asdict(trial)
+    (folder / TRIAL_FILE).write_text(json.dumps(record | {"status": "running"}, indent=2))
+    env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": repo}
+    with open(folder / LOG_FILE, "ab") as log:
+        proc = subprocess.run(
+            [sys.executable, *trial.command()],
+            cwd=repo,
+            env=env,
+            stdout=log,
+            stderr=log,
+            preexec_fn=_trial_process_setup,
+        )
+    tail = (folder / LOG_FILE).read_text(errors="replace").splitlines()[-5:]
+    status = "finished" if proc.returncode == 0 else "failed"
+    (folder / TRIAL_FILE).write_text(json.dumps(record | {"status": status, "returncode": proc.returncode}, indent=2))
+    return {"name": trial.name, "status": status, "returncode": proc.returncode, "tail": tail}
+
+
+def progress_line(trial: Trial) -> str:
+    """``task variant seed: status, step, last returns`` from the trial's metrics."""
+    folder = Path(trial.folder)
+    rows = read_metrics(folder)
+    status = trial_status(folder)
+    if not rows:
+        return f"{trial.task:<16} {trial.variant:<16} s{trial.seed}  {status}"
+    last = rows[-1]
+    if "eval/return_mean" in last:
+        returns = f"return {float(last['eval/return_mean']):.1f}"
+    else:
+        returns = (
+            f"standard {float(last['eval/standard_return_mean']):.1f}  "
+            f"one-step {float(last['eval/one_step_return_mean']):.1f}"
+        )
+    return f"{trial.task:<16} {trial.variant:<16} s{trial.seed}  {status:<8} step {int(last['step']):>8,}  {returns}"
+
+
+def connect(address: str) -> None:
+    """Start Ray here (``local``) or join a cluster (``auto``, ``ray://HOST:PORT``)."""
+    import ray
+
+    if address == "local":
+        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+
+
+def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float) -> list[dict]:
+    """Run the unfinished trials on Ray; returns each trial's result (finished ones skipped)."""
+    import ray
+
+    storage.mkdir(parents=True, exist_ok=True)
+    (storage / SWEEP_FILE.format(name=sweep.name)).write_text(
+        json.dumps({"name": sweep.name, "trials": [dataclasses.asdict(t) for t in sweep.trials]}, indent=2)
+    )
+    todo = [t for t in sweep.trials if trial_status(Path(t.folder)) != "finished"]
+    print(
+        f"sweep {sweep.name}: {len(sweep.trials)} trials, {len(sweep.trials) - len(todo)} finished already", flush=True
+    )
+    if not todo:
+        return []
+    connect(address)
+    remote = ray.remote(num_cpus=1, max_retries=3)(run_trial)
+    repo = str(Path(__file__).resolve().parent.parent)
+    pending = {remote.remote(t, repo): t for t in todo}
+    results, shown = [], ""
+
+    def interrupt(_signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)  # SIGTERM as Ctrl-C: Ray shuts down, trials checkpoint
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), timeout=refresh_s)
+            for ref in done:
+                pending.pop(ref)
+                results.append(ray.get(ref))
+            block = "\n".join(progress_line(t) for t in sweep.trials)
+            if block != shown:
+                print(block + "\n", flush=True)
+                shown = block
+    finally:
+        ray.shutdown()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: a bad sweep file or flag prints one line and exits 2 before anything starts."""
+    p = argparse.ArgumentParser(prog="python -m training.sweep", description=__doc__.split("\n\n")[0])
+    p.add_argument("sweep", type=Path, help="a sweep file (TOML)")
+    p.add_argument("--address", default="local", help="local (start Ray here), auto, or ray://HOST:PORT")
+    p.add_argument("--storage", type=Path, default=None, help="trial folders go here (default: runs/sweeps/NAME)")
+    p.add_argument("--dry-run", action="store_true", help="list the trials and their commands, start nothing")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field in every trial")
+    p.add_argument("--refresh", type=float, default=30.0, help="seconds between progress blocks")
+    args = p.parse_args(argv)
+    try:
+        overrides = {}
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            if not sep:
+                raise UsageError(f"--set {item!r}: expected FIELD=VALUE")
+            overrides[key] = parse_value(value)
+        sweep = load_sweep(args.sweep, overrides)
+        storage = args.storage or Path("runs") / "sweeps" / sweep.name
+        for trial in sweep.trials:
+            trial.folder = str((storage / trial.name).resolve())
+        if args.dry_run:
+            for trial in sweep.trials:
+                status = trial_status(Path(trial.folder))
+                print(f"{trial.name:<40} {status:<9} python {' '.join(trial.command())}")
+            return 0
+        results = run_sweep(sweep, storage, args.address, args.refresh)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: the trials checkpointed; run the same command again to continue", file=sys.stderr)
+        return 130
+    failed = [r for r in results if r["status"] != "finished"]
+    for result in failed:
+        print(f"FAILED {result['name']} (exit {result['returncode']}):", file=sys.stderr)
+        for line in result["tail"]:
+            print(f"    {line}", file=sys.stderr)
+    finished = sum(trial_status(Path(t.folder)) == "finished" for t in sweep.trials)
+    print(f"sweep {sweep.name}: {finished} of {len(sweep.trials)} trials finished, {len(failed)} failed this time")
+    for trial in sweep.trials:
+        print(progress_line(trial))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
