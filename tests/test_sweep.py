@@ -65,6 +65,22 @@ def test_a_tiny_sweep_interrupted_and_resumed_finishes_every_trial_once(tmp_path
     assert third.returncode == 0 and "4 finished already" in third.stdout  # finished trials are skipped
     table = run_module("training.plot", str(storage), "--table", check=True).stdout
     assert "| MultiGoal-v0 shared | 2 |" in table and "| MultiGoal-v0 separate | 2 |" in table
+    figure = run_module("training.plot", str(storage), "--out", str(tmp_path / "curves.png"), check=True)
+    assert "wrote" in figure.stdout and (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
+    sweep, storage = tmp_path / "fail.toml", tmp_path / "storage"
+    one_seed = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("steps = 600", "steps = 300")
+    sweep.write_text(one_seed + '\n[variants.gpu]\ndevice = "cuda"\n')  # no CUDA here: fails at run time
+    proc = subprocess.run(
+        [PYTHON, "-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1"],
+        cwd=REPO, capture_output=True, text=True, timeout=400,
+    )  # fmt: skip
+    if "FAILED" not in proc.stderr:
+        pytest.skip("this machine has CUDA: the failing variant ran")
+    assert proc.returncode == 1 and "FAILED MultiGoal-v0-gpu-s0" in proc.stderr and "CUDA" in proc.stderr
+    assert "2 of 3 trials finished, 1 failed" in proc.stdout
 
 
 def test_dry_run_lists_the_trials_with_overrides(tmp_path):

@@ -2,8 +2,10 @@
 
     python -m training.plot RUN [RUN ...] --out FIG.png [--table]
 
-A RUN is a run folder or a ``metrics.csv``. Runs that differ only in their seed are
-grouped into one curve (mean, shaded one std). ``--table`` prints, as markdown, the last
+A RUN is a run folder, a ``metrics.csv``, or a sweep folder (``training.sweep``: its
+trials, grouped by task and variant). Runs that differ only in their seed are grouped
+into one curve (mean, shaded one std); runs of several tasks give one figure per task
+(``FIG-TASK.png``). ``--table`` prints, as markdown, the last
 common evaluation of each group: mean and std over seeds of the seeds' mean returns, and
 each seed's value.
 """
@@ -59,6 +61,17 @@ def expand_sweeps(runs: list[Path]) -> list[Path]:
             trials = json.loads(sweep.read_text())["trials"]
             out += [Path(t["folder"]) for t in trials if (Path(t["folder"]) / METRICS_FILE).exists()]
     return list(dict.fromkeys(out))
+
+
+def runs_by_task(runs: list[Path]) -> dict[str, list[Path]]:
+    """Runs grouped by the env they trained on (``config.json``'s ``env``)."""
+    groups: dict[str, list[Path]] = defaultdict(list)
+    for run in runs:
+        folder = run.parent if run.name == METRICS_FILE else run
+        config = folder / CONFIG_FILE
+        task = json.loads(config.read_text()).get("env", "") if config.exists() else ""
+        groups[task].append(run)
+    return dict(groups)
 
 
 def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
@@ -142,8 +155,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.table:
             print(summary_table(args.runs))
         if args.out is not None:
-            plot(args.runs, args.out, args.title)
-            print(f"wrote {args.out}")
+            by_task = runs_by_task(expand_sweeps(args.runs))
+            if len(by_task) == 1:
+                plot(args.runs, args.out, args.title)
+                print(f"wrote {args.out}")
+            for task, runs in by_task.items() if len(by_task) > 1 else ():  # curves per task
+                out = args.out.with_name(f"{args.out.stem}-{task}{args.out.suffix}")
+                plot(runs, out, f"{args.title}: {task}" if args.title else task)
+                print(f"wrote {out}")
     except (ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
