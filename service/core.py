@@ -15,7 +15,7 @@ import numpy as np
 
 from model_format.runtime import Actions, OnnxPolicy
 from service.auth import key_matches
-from service.batching import Batcher, call_work, run_policy
+from service.batching import INLINE_MAX_WORK, Batcher, call_work, run_policy
 from service.errors import ClientGone, DeadlineExceeded, InvalidInput, OverLimit, Unauthenticated, UnknownModel
 from service.middleware import BATCH, NFE
 from service.registry import ModelRegistry
@@ -107,11 +107,11 @@ class ActingCore:
                 f"candidate); the limit is {self.settings.max_work} (TRFP_MAX_WORK): send fewer observations, "
                 "steps or candidates"
             )
+        run = self._run(policy, obs, steps, candidates, deterministic, seed, disconnected)
         try:
-            result = await asyncio.wait_for(
-                self._run(policy, obs, steps, candidates, deterministic, seed, disconnected),
-                self.settings.request_timeout_s,
-            )
+            # A small call runs on the event loop and returns at once: no deadline task for it
+            # (wait_for would cost a task and a loop turn on the hot path).
+            result = await (run if work <= INLINE_MAX_WORK else asyncio.wait_for(run, self.settings.request_timeout_s))
         except TimeoutError:
             raise DeadlineExceeded(
                 f"the request was still computing after {self.settings.request_timeout_s:g} s "
@@ -123,7 +123,8 @@ class ActingCore:
         return Acted(name, steps, candidates, deterministic, obs, result)
 
     async def _run(self, policy, obs, steps, candidates, deterministic, seed, disconnected) -> Actions:
-        if disconnected is not None and call_work(policy, obs.shape[0], steps, candidates, deterministic) > 64:
+        heavy = call_work(policy, obs.shape[0], steps, candidates, deterministic) > INLINE_MAX_WORK
+        if disconnected is not None and heavy:
             if await disconnected():
                 raise ClientGone("the client disconnected before its work started")
         if self.batcher is not None:
