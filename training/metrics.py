@@ -79,12 +79,13 @@ class MetricsCSV:
 
     def __init__(self, run_dir: Path):
         self.path = run_dir / METRICS_FILE
-        self.fields = list(read_metrics(run_dir)[0]) if self.path.exists() and read_metrics(run_dir) else None
-        if self.fields is not None:
+        rows = read_metrics(run_dir)
+        self.fields = list(rows[0]) if rows else None
+        if rows:
             with open(self.path, newline="") as handle:
                 on_disk = next(csv.reader(handle), [])
             if on_disk != self.fields:  # legacy names: rewrite under today's
-                _write_rows(self.path, read_metrics(run_dir))
+                _write_rows(self.path, rows)
 
     def write(self, row: dict) -> None:
         """Append ``row`` and flush, so the file is complete after every evaluation."""

@@ -80,7 +80,6 @@ async def act_raw(
     ([B, obs_dim], row-major; ``X-Trfp-Shape: B,obs_dim`` optional), the options are query
     parameters, and the reply is raw float32 too. Errors answer JSON, as on ``/act``."""
     core = _core(request)
-    body = None
 
     def decode(policy):
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -90,7 +89,6 @@ async def act_raw(
             )
         return raw_observations(policy, core.settings, body, request.headers.get("x-trfp-shape"))
 
-    core.authenticate(request.headers.get("x-api-key"), request.headers.get("authorization"))
     body = await request.body()
     done = await core.act(
         model=model,

@@ -309,7 +309,6 @@ def infer_reply(request: InferRequest, done) -> tuple[bytes, bytes]:
 async def infer(request: Request, name: str) -> Response:
     """Actions for the observations in the one input tensor (JSON, or Triton's binary extension)."""
     core = _core(request)
-    core.authenticate(request.headers.get("x-api-key"), request.headers.get("authorization"))
     body, binary = parse_infer_request(await request.body(), request.headers.get("inference-header-content-length"))
     params = body.parameters
     done = await core.act(
