@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test lint setup setup-serve clean
+.PHONY: serve test lint setup setup-serve clean proto
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,11 @@ test: $(VENV)/.installed
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+
+## Compile protocol/grpc_predict_v2.proto into the descriptor set the service and clients load.
+proto: $(VENV)/.installed
+	$(VENV)/bin/python -m grpc_tools.protoc -I. --descriptor_set_out=protocol/grpc_predict_v2.binpb \
+		protocol/grpc_predict_v2.proto
 
 clean:
 	rm -rf $(VENV) $(SERVE_VENV) .pytest_cache .ruff_cache

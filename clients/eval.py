@@ -1,10 +1,11 @@
 """Evaluate a served TRFP policy on a Gymnasium env.
 
     python clients/eval.py --env Walker2d-v5 [--url http://127.0.0.1:8000] [--episodes 10]
+    python clients/eval.py --env Walker2d-v5 --transport grpc [--url 127.0.0.1:8001]
 
 Prints the mean and std of the return, episode lengths, and the client-side latency of
-``/act`` (p50, p99) with the NFE per action; ``--json`` prints one JSON object instead.
-Needs only httpx, numpy and gymnasium.
+each call (p50, p99) with the NFE per action; ``--json`` prints one JSON object instead.
+Needs only httpx, numpy and gymnasium (and grpcio with ``--transport grpc``).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             api_key=args.api_key,
             env=env,
             encoding=args.encoding,
+            transport=args.transport,
         ) as policy:
             with tqdm(total=args.episodes, desc=f"{policy.model} @ {args.url}", unit="ep", file=sys.stderr) as bar:
 
@@ -88,6 +90,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         "env": args.env,
         "model": card["name"],
         "url": args.url,
+        "transport": args.transport,
         "episodes": len(results),
         "seed": args.seed,
         "steps": served["steps"],
@@ -119,7 +122,8 @@ def print_summary(s: dict) -> None:
     print(f"  return    {s['return_mean']:.1f} +- {s['return_std']:.1f}")
     print(f"  length    {s['length_mean']:.1f} (min {min(s['lengths'])}, max {max(s['lengths'])})")
     print(
-        f"  /act      p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms over {s['act_requests']} calls"
+        f"  {s['transport']:<9} p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms "
+        f"over {s['act_requests']} calls"
     )
     if "goals_reached" in s:
         print("  goals     " + ", ".join(f"{g}: {n}" for g, n in s["goals_reached"].items()))
@@ -131,7 +135,15 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     p = argparse.ArgumentParser(prog="python clients/eval.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", required=True, help="Gymnasium env id, e.g. Walker2d-v5")
-    p.add_argument("--url", default=os.environ.get("TRFP_URL", "http://127.0.0.1:8000"), help="service URL")
+    p.add_argument(
+        "--url",
+        default=None,
+        help="service URL (default TRFP_URL or http://127.0.0.1:8000); with --transport grpc, host:port "
+        "(default TRFP_GRPC_TARGET or 127.0.0.1:8001)",
+    )
+    p.add_argument(
+        "--transport", choices=("http", "grpc"), default="http", help="grpc: Open Inference Protocol ModelInfer calls"
+    )
     p.add_argument("--model", default=None, help="model name (default: the env id)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to run")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode and the noise (same seed, same run)")
@@ -151,7 +163,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: one clear line and exit code 2 on any user-facing failure."""
     args = build_parser().parse_args(argv)
+    if args.url is None:
+        grpc = args.transport == "grpc"
+        args.url = (
+            os.environ.get("TRFP_GRPC_TARGET", "127.0.0.1:8001")
+            if grpc
+            else os.environ.get("TRFP_URL", "http://127.0.0.1:8000")
+        )
     try:
+        if args.transport == "grpc" and args.encoding != "json":
+            raise UsageError("--encoding is for HTTP; gRPC always sends raw float32 tensors")
         if args.episodes < 1 or args.num_envs < 1:
             raise UsageError("--episodes and --num-envs must be at least 1")
         if args.seed < 0:

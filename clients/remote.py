@@ -1,8 +1,10 @@
 """``RemotePolicy``: a served TRFP policy behind one keep-alive HTTP connection.
 
-Needs only httpx and numpy::
+Needs only httpx and numpy (and grpcio for gRPC)::
 
     with RemotePolicy("http://127.0.0.1:8000", model="Walker2d-v5", env=env) as policy:
+        action = policy.predict(obs)
+    with RemotePolicy("127.0.0.1:8001", transport="grpc", model="Walker2d-v5") as policy:
         action = policy.predict(obs)
 """
 
@@ -25,8 +27,10 @@ class RemotePolicy:
     ``model=None`` uses the service's default model. ``steps``/``candidates``
     ``None`` use the service's defaults. When ``env`` (a Gymnasium env or vector env)
     is given, its observation and action sizes are checked against the model card.
-    Client-side latencies of ``/act`` are kept in ``latencies_s``. ``encoding="raw"``
+    Client-side latencies of each call are kept in ``latencies_s``. ``encoding="raw"``
     sends and receives little-endian float32 (``POST /act/raw``) instead of JSON.
+    ``transport="grpc"``: ``url`` is the gRPC ``host:port`` (``TRFP_GRPC_PORT``) and each
+    call is an Open Inference Protocol ``ModelInfer`` with raw float32 tensors.
     """
 
     def __init__(
@@ -40,17 +44,43 @@ class RemotePolicy:
         env: Any = None,
         timeout_s: float = 10.0,
         encoding: str = "json",
+        transport: str = "http",
     ):
         if encoding not in ("json", "raw"):
             raise RemotePolicyError(f"encoding must be 'json' or 'raw', got {encoding!r}")
-        self.encoding = encoding
+        if transport not in ("http", "grpc"):
+            raise RemotePolicyError(f"transport must be 'http' or 'grpc', got {transport!r}")
+        self.encoding, self.transport = encoding, transport
         self.url = url.rstrip("/")
         self.steps, self.candidates, self.deterministic = steps, candidates, deterministic
-        headers = {"x-api-key": api_key} if api_key else {}
-        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout_s)
         self.latencies_s: list[float] = []
-        self.nfe: int | None = None  # as the service reported for the last /act
+        self.nfe: int | None = None  # as the service reported for the last call
         self.served: dict = {}  # steps, candidates and deterministic the service last used
+        self._grpc = self._http = None
+        if transport == "grpc":
+            self._connect_grpc(model, api_key, timeout_s)
+        else:
+            headers = {"x-api-key": api_key} if api_key else {}
+            self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout_s)
+            self._connect_http(model)
+        self.obs_dim, self.act_dim = int(self.card["obs_dim"]), int(self.card["act_dim"])
+        if env is not None:
+            self.check_env(env)
+
+    def _connect_grpc(self, model: str | None, api_key: str | None, timeout_s: float) -> None:
+        from clients.grpc_client import OipGrpcClient, OipGrpcError
+
+        if "://" in self.url and not self.url.startswith("grpc://"):
+            raise RemotePolicyError(f"a gRPC target is host:port (TRFP_GRPC_PORT), got the URL {self.url}")
+        self._grpc = OipGrpcClient(self.url, api_key=api_key, timeout_s=timeout_s)
+        try:
+            self.card = self._grpc.metadata(model)
+        except OipGrpcError as exc:
+            self._grpc.close()
+            raise RemotePolicyError(str(exc)) from None
+        self.model = self.card["name"]
+
+    def _connect_http(self, model: str | None) -> None:
         try:
             if model is None:
                 model = self._get("/models")["default"]
@@ -61,9 +91,6 @@ class RemotePolicy:
             self._http.close()
             raise
         self.model = model
-        self.obs_dim, self.act_dim = int(self.card["obs_dim"]), int(self.card["act_dim"])
-        if env is not None:
-            self.check_env(env)
 
     def check_env(self, env: Any) -> None:
         """Raise ``RemotePolicyError`` unless ``env``'s sizes match the model's."""
@@ -78,6 +105,8 @@ class RemotePolicy:
 
     def predict(self, obs: np.ndarray, seed: int | None = None) -> np.ndarray:
         """The action for one observation."""
+        if self.transport == "grpc":
+            return self._infer_grpc(np.asarray(obs, np.float32).reshape(1, -1), seed)[0]
         if self.encoding == "raw":
             return self._act_raw(np.asarray(obs, np.float32).reshape(1, -1), seed)[0]
         body = self._act({"observation": np.asarray(obs, np.float64).ravel().tolist()}, seed)
@@ -85,14 +114,16 @@ class RemotePolicy:
 
     def predict_batch(self, obs_batch: np.ndarray, seed: int | None = None) -> np.ndarray:
         """Actions for a batch [B, obs_dim] in one request."""
+        if self.transport == "grpc":
+            return self._infer_grpc(np.asarray(obs_batch, np.float32).reshape(len(obs_batch), -1), seed)
         if self.encoding == "raw":
             return self._act_raw(np.asarray(obs_batch, np.float32).reshape(len(obs_batch), -1), seed)
         rows = np.asarray(obs_batch, np.float64).reshape(len(obs_batch), -1).tolist()
         return np.asarray(self._act({"observations": rows}, seed)["actions"], np.float32)
 
     def close(self) -> None:
-        """Close the HTTP connection."""
-        self._http.close()
+        """Close the connection (HTTP or gRPC channel)."""
+        (self._grpc or self._http).close()
 
     def __enter__(self) -> RemotePolicy:
         return self
@@ -112,6 +143,21 @@ class RemotePolicy:
         self.nfe = reply.get("nfe")
         self.served = {k: reply.get(k) for k in ("steps", "candidates", "deterministic")}
         return reply
+
+    def _infer_grpc(self, obs: np.ndarray, seed: int | None) -> np.ndarray:
+        from clients.grpc_client import OipGrpcError
+
+        started = time.perf_counter()
+        try:
+            actions, _, served = self._grpc.infer(
+                self.model, obs, self.steps, self.candidates, self.deterministic, seed
+            )
+        except OipGrpcError as exc:
+            raise RemotePolicyError(str(exc)) from None
+        self.latencies_s.append(time.perf_counter() - started)
+        self.nfe = served.pop("nfe")
+        self.served = served | {"deterministic": self.deterministic}
+        return actions
 
     def _act_raw(self, obs: np.ndarray, seed: int | None) -> np.ndarray:
         params = {"model": self.model, "deterministic": str(self.deterministic).lower()}

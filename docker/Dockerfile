@@ -10,6 +10,7 @@ COPY service service
 COPY training training
 COPY clients clients
 COPY envs envs
+COPY protocol protocol
 RUN python3 -m venv /opt/venv \
  && /opt/venv/bin/pip install --no-cache-dir --upgrade pip \
  && /opt/venv/bin/pip install --no-cache-dir '.[serve]' \
@@ -25,7 +26,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     TRFP_MODEL_DIR=/models
 USER trfp
-EXPOSE 8000
+EXPOSE 8000 8001
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
   CMD ["python3", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
 # Idle keep-alive connections close after 5 s; at most 512 connections at once (503 past it).

@@ -16,6 +16,9 @@ services:
       # One thread per replica: the replicas already share the cores.
       TRFP_ORT_WIDE_THREADS: ${TRFP_ORT_WIDE_THREADS:-1}
       TRFP_MAX_BATCH: ${TRFP_MAX_BATCH:-1024}
+      # The Open Inference Protocol over gRPC beside HTTP (the balancer publishes both).
+      TRFP_GRPC_PORT: 8001
+      TRFP_GRPC_HOST: 0.0.0.0
       # Required: an empty key is refused by the service, and a deployment without one is open.
       TRFP_API_KEY: ${TRFP_API_KEY:?set TRFP_API_KEY to the key clients must send}
     volumes:
@@ -53,8 +56,10 @@ services:
     image: localhost/trfp-lb:latest
     environment:
       TRFP_UPSTREAM: policy:8000
+      TRFP_GRPC_UPSTREAM: policy:8001
     ports:
       - "${TRFP_HOST:-127.0.0.1}:${TRFP_PORT:-8000}:80"
+      - "${TRFP_HOST:-127.0.0.1}:${TRFP_GRPC_PUBLISH_PORT:-8001}:81"
     depends_on:
       policy:
         condition: service_healthy

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Build the images, bring docker/compose.yaml up, check /act through the load balancer
-# reaches both replicas, and tear everything down whatever happens.
+# Build the images, bring docker/compose.yaml up, check /act and gRPC ModelInfer through the
+# load balancer reach both replicas, and tear everything down whatever happens.
 #
 #   docker/smoke.sh            run the smoke test (docker, else podman + podman-compose)
 #   docker/smoke.sh --detect   print the engine that would be used; exit 1 if none is usable
@@ -12,6 +12,8 @@ cd "$(dirname "$0")/.."
 
 project=trfp-smoke
 port=${SMOKE_PORT:-18080}
+grpc_port=${SMOKE_GRPC_PORT:-18081}
+python=${PYTHON:-.venv/bin/python}
 requests=${SMOKE_REQUESTS:-40}
 
 detect() {
@@ -48,7 +50,7 @@ compose+=(-f docker/compose.yaml -p "$project")
 
 cleanup() {
   echo "smoke: tearing down"
-  TRFP_PORT=$port "${compose[@]}" down -t 2 >/dev/null 2>&1 || true
+  TRFP_PORT=$port TRFP_GRPC_PUBLISH_PORT=$grpc_port "${compose[@]}" down -t 2 >/dev/null 2>&1 || true
 }
 trap cleanup EXIT
 
@@ -82,14 +84,14 @@ size=$("$engine" image inspect localhost/trfp-service:latest --format '{{.Size}}
 echo "smoke: runtime image localhost/trfp-service:latest is $((size / 1000000)) MB"
 
 echo "smoke: starting 2 replicas and the load balancer on 127.0.0.1:$port"
-TRFP_PORT=$port "${compose[@]}" up -d >/dev/null
+TRFP_PORT=$port TRFP_GRPC_PUBLISH_PORT=$grpc_port "${compose[@]}" up -d >/dev/null
 
 url=http://127.0.0.1:$port
 deadline=$((SECONDS + 180))
 until curl -fsS "$url/readyz" >/dev/null 2>&1; do
   if [ $SECONDS -gt $deadline ]; then
     echo "smoke: FAIL: the service did not become ready through the load balancer" >&2
-    TRFP_PORT=$port "${compose[@]}" logs 2>&1 | tail -40 >&2
+    TRFP_PORT=$port TRFP_GRPC_PUBLISH_PORT=$grpc_port "${compose[@]}" logs 2>&1 | tail -40 >&2
     exit 1
   fi
   sleep 1
@@ -113,4 +115,5 @@ if [ "$unkeyed" != 401 ]; then
   echo "smoke: FAIL: /act without the key answered $unkeyed, not 401" >&2
   exit 1
 fi
+"$python" docker/smoke_grpc.py "127.0.0.1:$grpc_port" "$TRFP_API_KEY" "$requests"
 echo "smoke: PASS"

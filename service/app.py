@@ -2,10 +2,11 @@
 
 Loads every model folder under ``TRFP_MODEL_DIR`` (default: the shipped ``models/``)
 with ONNX Runtime and answers ``POST /act``, ``/act/raw`` and the Open Inference
-Protocol. It never imports torch. Layout: ``core`` (the transport-neutral acting core),
-``errors`` (domain errors and their HTTP codes), ``routes/`` (one module per concern),
-``middleware``, ``batching``, ``registry``, ``settings``.
-"""
+Protocol, over HTTP and (with ``TRFP_GRPC_PORT``) gRPC. It never imports torch.
+Layout: ``core`` (the transport-neutral acting core), ``errors`` (domain errors and
+their HTTP codes), ``routes/`` (one module per HTTP concern), ``grpc_server`` (the gRPC
+adapter), ``tensors`` (the OIP input tensor), ``middleware``, ``batching``,
+``registry``, ``settings``."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.batching import Batcher
 from service.core import ActingCore
 from service.errors import ServiceError, error_body, http_status
+from service.grpc_server import check_port_free, start_grpc_server
 from service.middleware import AccessGate, BodyLimit, InstanceHeader, Metrics
 from service.registry import ModelRegistry
 from service.routes import act, health, models, oip
@@ -106,6 +108,8 @@ def body_limit(settings: Settings, registry: ModelRegistry | None) -> int:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service app; ``settings`` default to the ``TRFP_*`` environment."""
     settings = settings or load_settings()
+    if settings.grpc_port is not None:
+        check_port_free(settings.grpc_host, settings.grpc_port)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -124,8 +128,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         registry.load_all()
         batcher = Batcher(settings.batch_max_rows, settings.batch_wait_us) if settings.batching else None
-        app.state.core = ActingCore(settings, registry, batcher)
-        yield
+        app.state.core = core = ActingCore(settings, registry, batcher)
+        grpc_server = None
+        if settings.grpc_port is not None:
+            limit = body_limit(settings, registry)
+            grpc_server = await start_grpc_server(core, settings.grpc_host, settings.grpc_port, limit)
+        try:
+            yield
+        finally:
+            if grpc_server is not None:
+                await grpc_server.stop(grace=2)
 
     app = FastAPI(
         title="trfp policy service",

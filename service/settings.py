@@ -61,6 +61,13 @@ class Settings(BaseSettings):
     api_key: SecretStr | None = Field(
         None, description="if set, every route but the health routes needs this key (X-API-Key or Bearer)"
     )
+    grpc_port: int | None = Field(
+        None,
+        ge=1,
+        le=65535,
+        description="also serve the Open Inference Protocol over gRPC on this port (convention: 8001); unset: no gRPC",
+    )
+    grpc_host: str = Field("127.0.0.1", description="address the gRPC server binds (0.0.0.0: every interface)")
     instance: str = Field(
         default_factory=socket.gethostname,
         description="named in every response's X-Trfp-Instance header (default: the host name)",

@@ -37,6 +37,16 @@ def server(tmp_path_factory):
         yield url
 
 
+@pytest.fixture(scope="module")
+def grpc_server(tmp_path_factory):
+    """(HTTP URL, gRPC target) of a server of the shipped MultiGoal-v0 with gRPC on."""
+    models = tmp_path_factory.mktemp("served_grpc")
+    shutil.copytree(SERVED_MODEL, models / SERVED_MODEL.name)
+    port = free_port()
+    with serve(models, TRFP_GRPC_PORT=str(port)) as url:
+        yield url, f"127.0.0.1:{port}"
+
+
 def eval_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*EVAL, *args], cwd=REPO, capture_output=True, text=True, timeout=300)
 
@@ -160,6 +170,56 @@ def test_remote_policy_raw_encoding_matches_json(server):
     assert proc.returncode == 0, proc.stderr
 
 
+def test_remote_policy_over_grpc_matches_http(grpc_server):
+    url, target = grpc_server
+    obs = np.random.default_rng(0).standard_normal((4, 2))
+    with (
+        RemotePolicy(url, model="MultiGoal-v0", steps=2, candidates=3, deterministic=False) as over_http,
+        RemotePolicy(target, model="MultiGoal-v0", steps=2, candidates=3, deterministic=False, transport="grpc") as g,
+    ):
+        np.testing.assert_allclose(g.predict_batch(obs, seed=3), over_http.predict_batch(obs, seed=3), atol=1e-6)
+        np.testing.assert_allclose(g.predict(obs[0], seed=3), over_http.predict(obs[0], seed=3), atol=1e-6)
+        assert g.nfe == over_http.nfe and g.served == over_http.served and len(g.latencies_s) == 2
+        with pytest.raises(RemotePolicyError, match="expects 2 numbers"):
+            g.predict_batch(np.zeros((2, 3)))
+    with RemotePolicy(target, transport="grpc") as default:  # no model named: the service's default
+        assert default.model == "MultiGoal-v0" and default.obs_dim == 2
+    with pytest.raises(RemotePolicyError, match="cannot reach the gRPC service"):
+        RemotePolicy(f"127.0.0.1:{free_port()}", transport="grpc", timeout_s=2)
+    with pytest.raises(RemotePolicyError, match="host:port"):
+        RemotePolicy(url, transport="grpc")
+    with pytest.raises(RemotePolicyError, match="unknown model"):
+        RemotePolicy(target, model="nope", transport="grpc")
+
+
+def test_eval_cli_over_grpc_gives_the_http_episodes(grpc_server):
+    url, target = grpc_server
+    args = ["--env", "MultiGoal-v0", "--episodes", "2", "--steps", "1", "--json"]
+    over_http = eval_cli(*args, "--url", url)
+    over_grpc = eval_cli(*args, "--url", target, "--transport", "grpc")
+    assert over_http.returncode == over_grpc.returncode == 0, over_grpc.stderr
+    first, second = json.loads(over_http.stdout), json.loads(over_grpc.stdout)
+    assert first["returns"] == second["returns"] and second["transport"] == "grpc"
+    refused = eval_cli(*args, "--url", target, "--transport", "grpc", "--encoding", "raw")
+    assert refused.returncode == 2 and "--encoding is for HTTP" in refused.stderr
+
+
+@pytest.mark.skipif(shutil.which("node") is None or shutil.which("npm") is None, reason="node/npm not installed")
+def test_node_grpc_example(grpc_server):
+    _, target = grpc_server
+    example = REPO / "clients/examples/grpc"
+    if not (example / "node_modules").is_dir():
+        install = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=example, capture_output=True,
+                                 text=True, timeout=300)  # fmt: skip
+        if install.returncode != 0:
+            pytest.skip(f"npm ci failed (no registry?): {install.stderr.strip()[-300:]}")
+    proc = subprocess.run(["node", str(example / "act.mjs"), target, "MultiGoal-v0"], capture_output=True,
+                          text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    body = json.loads(proc.stdout)
+    assert body["model"] == "MultiGoal-v0" and len(body["action"]) == 2 and body["nfe"] == 4
+
+
 def test_vector_env_one_request_per_step(server):
     envs = make_vector_env("MultiGoal-v0", 3)
     with RemotePolicy(server, model="MultiGoal-v0", env=envs) as policy:
@@ -216,7 +276,7 @@ def test_record_video_writes_an_mp4(server, tmp_path):
 def test_clients_import_no_torch_and_no_onnxruntime():
     script = (
         "import sys; sys.modules['torch'] = None; sys.modules['onnxruntime'] = None\n"
-        "import clients.remote, clients.rollout, clients.eval\n"
+        "import clients.remote, clients.rollout, clients.eval, clients.grpc_client\n"
         "print('ok')"
     )
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)

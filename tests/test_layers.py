@@ -16,11 +16,22 @@ from tests.conftest import REPO
 # package -> top-level modules it must never import
 FORBIDDEN = {
     "model_format": {"torch", "fastapi", "training", "service", "clients", "envs", "gymnasium"},
+    "protocol": {"torch", "fastapi", "onnxruntime", "training", "service", "clients", "envs", "model_format", "grpc"},
     "envs": {"torch", "onnxruntime", "training", "service", "clients", "model_format"},
     "service": {"torch", "gymnasium", "training", "clients", "envs", "tools"},
     "training": {"service", "clients", "tools"},
     "clients": {"torch", "onnxruntime", "training", "service", "tools"},
 }
+
+
+def test_the_protocol_descriptor_set_is_compiled_from_the_proto(tmp_path):
+    protoc = pytest.importorskip("grpc_tools.protoc")
+    from protocol import DESCRIPTOR_SET, PROTO
+
+    out = tmp_path / "set.binpb"
+    rel = PROTO.relative_to(REPO)
+    assert protoc.main(["protoc", f"-I{REPO}", f"--descriptor_set_out={out}", str(rel)]) == 0
+    assert out.read_bytes() == DESCRIPTOR_SET.read_bytes(), "protocol/ is stale: run make proto"
 
 
 def imported_modules(package: str) -> dict[str, set[str]]:

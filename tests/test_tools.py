@@ -56,6 +56,21 @@ def test_service_bench_runs_every_case_without_errors(model_dir):
     assert load.returncode == 0 and "0 errors" in load.stdout, load.stdout + load.stderr
 
 
+def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir):
+    proc = run_module("tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20")
+    assert proc.returncode == 0, proc.stderr
+    from tools.serve_bench import OVERHEAD_GOALS
+
+    for label, *_ in OVERHEAD_GOALS:
+        assert label in proc.stdout, proc.stdout
+    for line in ("HTTP /act", "FastAPI echo", "gRPC ModelInfer", "grpc.aio echo", "in-process"):
+        assert line in proc.stdout
+    proc = run_module("tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20", "--json")
+    figures = json.loads(proc.stdout)
+    assert figures["grpc"]["requests"] == figures["grpc_echo"]["requests"] == 20
+    assert figures["grpc_batch_ratio"] > 0 and figures["raw_batch_ratio"] > 0
+
+
 def test_throughput_bench_and_update_profile_print_their_figures():
     proc = run_module(
         "tools.train_bench", "--updates", "3", "--steps", "3", "--warmup", "1", "--threads", "1", "--json"

@@ -1,6 +1,7 @@
 """Service latency and throughput against a bare FastAPI echo, side by side.
 
     python -m tools.serve_bench [--model NAME] [--requests 400] [--seconds 5] [--json]
+    python -m tools.serve_bench --overhead [--requests 2000]    the serving-overhead goals
 
 Starts, on 127.0.0.1, the real service (``uvicorn service.app:app``) and a bare FastAPI
 app whose one endpoint only parses and echoes a payload of the same shape
@@ -10,6 +11,11 @@ at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4), 8 observations
 (K=4, N=4) (where batching merges calls) and a batch of 256 observations at (K=1, N=4),
 the K=1 and batch cases also in the raw float32 encoding (``/act/raw``, against the same
 JSON echo), plus ONNX Runtime's own compute time for the same calls, measured in process.
+
+``--overhead`` measures the serving overhead against the compute, HTTP and gRPC: the
+service's p50 (K=1, N=4, one client) over a bare FastAPI echo and a bare ``grpc.aio``
+echo servicer of the same message, and the observations/s of a 256 x 4 batch on
+``/act/raw`` and gRPC raw contents against the same ``policy.onnx`` call made in process.
 """
 
 from __future__ import annotations
@@ -77,6 +83,45 @@ async def echo(body: EchoRequest) -> EchoResponse:
     return EchoResponse(**common, nfe=0, actions=[r[:ECHO_ACT_DIM] for r in rows], q_values=[0.0] * len(rows))
 
 
+# ---- the bare gRPC echo: a grpc.aio servicer that parses a ModelInferRequest and answers a
+# ModelInferResponse of the service's shape (actions: the first act_dim observation values).
+
+
+async def _grpc_echo(port: int, act_dim: int) -> None:
+    import grpc
+
+    from protocol import SERVICE_NAME, oip
+
+    async def infer(request, _context):
+        rows = np.frombuffer(request.raw_input_contents[0], "<f4").reshape(list(request.inputs[0].shape))
+        rows = rows.reshape(-1, rows.shape[-1])
+        actions = np.ascontiguousarray(rows[:, :act_dim])
+        reply = oip.ModelInferResponse(model_name=request.model_name, model_version="1", id=request.id)
+        for key in ("steps", "candidates", "nfe"):
+            reply.parameters[key].int64_param = 1
+        reply.outputs.add(name="action", datatype="FP32", shape=list(actions.shape))
+        reply.outputs.add(name="q_value", datatype="FP32", shape=[len(rows)])
+        reply.raw_output_contents.extend([actions.tobytes(), np.zeros(len(rows), "<f4").tobytes()])
+        return reply
+
+    async def live(_request, _context):
+        return oip.ServerLiveResponse(live=True)
+
+    handlers = {
+        name: grpc.unary_unary_rpc_method_handler(
+            fn,
+            request_deserializer=oip.METHODS[name][0].FromString,
+            response_serializer=oip.METHODS[name][1].SerializeToString,
+        )
+        for name, fn in (("ModelInfer", infer), ("ServerLive", live))
+    }
+    server = grpc.aio.server()
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_insecure_port(f"127.0.0.1:{port}")
+    await server.start()
+    await server.wait_for_termination()
+
+
 # ---- running servers and clients
 
 
@@ -87,11 +132,16 @@ def _free_port() -> int:
 
 
 class Server:
-    """A uvicorn process on 127.0.0.1 for the duration of a ``with`` block."""
+    """A uvicorn process on 127.0.0.1 for the duration of a ``with`` block; with ``grpc``,
+    the service's gRPC port is on too (``self.target``)."""
 
-    def __init__(self, app: str, env: dict[str, str]):
+    def __init__(self, app: str, env: dict[str, str], grpc: bool = False):
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        self.target = None
+        if grpc:
+            grpc_port = _free_port()
+            self.target, env = f"127.0.0.1:{grpc_port}", env | {"TRFP_GRPC_PORT": str(grpc_port)}
         cmd = [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(self.port), "--no-access-log"]
         cmd += ["--log-level", "warning"]
         self.proc = subprocess.Popen(cmd, env=os.environ | env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -112,6 +162,61 @@ class Server:
     def __exit__(self, *_exc) -> None:
         self.proc.terminate()
         self.proc.wait(timeout=20)
+
+
+class GrpcEcho:
+    """The bare ``grpc.aio`` echo servicer in a process of its own (``self.target``)."""
+
+    def __init__(self, act_dim: int):
+        self.target = f"127.0.0.1:{_free_port()}"
+        cmd = [sys.executable, "-m", "tools.serve_bench", "--grpc-echo", self.target.split(":")[1]]
+        cmd += ["--echo-act-dim", str(act_dim)]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def __enter__(self) -> GrpcEcho:
+        import grpc
+
+        with grpc.insecure_channel(self.target) as channel:
+            grpc.channel_ready_future(channel).result(timeout=60)
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=20)
+
+
+def infer_bytes(body: dict) -> bytes:
+    """The ModelInferRequest of an ``/act`` body, serialized once (raw float32 input)."""
+    from protocol import oip
+
+    rows = np.asarray(body.get("observations") or [body["observation"]], "<f4")
+    request = oip.ModelInferRequest(model_name=body["model"], raw_input_contents=[rows.tobytes()])
+    request.inputs.add(name="observation", datatype="FP32", shape=list(rows.shape))
+    for key in ("steps", "candidates"):
+        request.parameters[key].int64_param = body[key]
+    return request.SerializeToString()
+
+
+def sequential_grpc(target: str, body: dict, requests: int) -> dict:
+    """Concurrency 1 over one channel: ModelInfer after ModelInfer, bytes in and out (the
+    client's own encoding is the same for every server, so it is left out)."""
+    import grpc
+
+    from protocol import method_path
+
+    payload = infer_bytes(body)
+    latencies = []
+    with grpc.insecure_channel(target) as channel:
+        infer = channel.unary_unary(method_path("ModelInfer"))
+        for _ in range(20):
+            infer(payload, timeout=30)
+        started = time.perf_counter()
+        for _ in range(requests):
+            t = time.perf_counter()
+            infer(payload, timeout=30)
+            latencies.append(time.perf_counter() - t)
+        wall = time.perf_counter() - started
+    return _summary(latencies, wall)
 
 
 def encode(body: dict, raw: bool) -> tuple[str, dict, bytes, dict]:
@@ -201,6 +306,63 @@ def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) 
     return (time.perf_counter() - started) / repeats * 1e3
 
 
+# The serving-overhead goals: (name, figure, bound, direction).
+OVERHEAD_GOALS = (
+    ("HTTP /act K=1 N=4 p50 / bare FastAPI echo p50", "http_p50_ratio", 1.25, "<="),
+    ("gRPC ModelInfer K=1 N=4 p50 / bare grpc.aio echo p50", "grpc_p50_ratio", 1.25, "<="),
+    ("gRPC ModelInfer K=1 N=4 p50 / HTTP /act p50", "grpc_vs_http_p50", 1.0, "<"),
+    ("/act/raw 256x4 K=1 obs/s / in-process policy.onnx obs/s", "raw_batch_ratio", 0.8, ">="),
+    ("gRPC raw 256x4 K=1 obs/s / in-process policy.onnx obs/s", "grpc_batch_ratio", 0.8, ">="),
+)
+
+
+def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, str]) -> dict:
+    """The serving overhead against the compute, all from this one run: the service's p50
+    over a bare echo on each transport (K=1 N=4, one client), and its observations/s on a
+    256 x 4 batch against the same ``policy.onnx`` call made in process."""
+    rng = np.random.default_rng(0)
+    one = {"model": model, "observation": rng.standard_normal(card.obs_dim).round(4).tolist(), "steps": 1}
+    one["candidates"] = 4
+    batch = one | {"observations": rng.standard_normal((256, card.obs_dim)).round(4).tolist()}
+    del batch["observation"]
+    out: dict = {"model": model, "requests": requests}
+    with Server("service.app:app", env, grpc=True) as service, Server("tools.serve_bench:echo_app", env) as echo:
+        with GrpcEcho(card.act_dim) as grpc_echo:
+            out["http"] = sequential(service.url, one, requests)
+            out["http_echo"] = sequential(echo.url, one, requests)
+            out["grpc"] = sequential_grpc(service.target, one, requests)
+            out["grpc_echo"] = sequential_grpc(grpc_echo.target, one, requests)
+            batch_requests = max(20, requests // 10)
+            out["raw_batch"] = sequential(service.url, batch, batch_requests, raw=True)
+            out["grpc_batch"] = sequential_grpc(service.target, batch, batch_requests)
+    out["in_process_ms"] = ort_compute_ms(model_dir, model, batch, repeats=max(50, requests // 4))
+    out["in_process_k1_ms"] = ort_compute_ms(model_dir, model, one, repeats=requests)
+    in_process_obs_s = 256 / (out["in_process_ms"] / 1e3)
+    out["http_p50_ratio"] = out["http"]["p50_ms"] / out["http_echo"]["p50_ms"]
+    out["grpc_p50_ratio"] = out["grpc"]["p50_ms"] / out["grpc_echo"]["p50_ms"]
+    out["grpc_vs_http_p50"] = out["grpc"]["p50_ms"] / out["http"]["p50_ms"]
+    out["raw_batch_ratio"] = out["raw_batch"]["requests_per_s"] * 256 / in_process_obs_s
+    out["grpc_batch_ratio"] = out["grpc_batch"]["requests_per_s"] * 256 / in_process_obs_s
+    out["in_process_obs_per_s"] = in_process_obs_s
+    return out
+
+
+def print_overhead(out: dict) -> None:
+    """The overhead figures and each goal, met or not."""
+    print(f"serving overhead, model {out['model']}, one client, {out['requests']} requests per case")
+    for key, label in (("http", "HTTP /act"), ("http_echo", "FastAPI echo"), ("grpc", "gRPC ModelInfer"),
+                       ("grpc_echo", "grpc.aio echo")):  # fmt: skip
+        print(f"  K=1 N=4  {label:18} p50 {out[key]['p50_ms']:.3f} ms  p99 {out[key]['p99_ms']:.3f} ms")
+    print(f"  K=1 N=4  in-process policy.onnx {out['in_process_k1_ms']:.3f} ms per call")
+    for key, label in (("raw_batch", "/act/raw"), ("grpc_batch", "gRPC raw")):
+        print(f"  256x4    {label:18} {out[key]['requests_per_s'] * 256:9.0f} obs/s  p50 {out[key]['p50_ms']:.2f} ms")
+    print(f"  256x4    {'in-process':18} {out['in_process_obs_per_s']:9.0f} obs/s  ({out['in_process_ms']:.2f} ms)")
+    for label, key, bound, direction in OVERHEAD_GOALS:
+        value = out[key]
+        met = value <= bound if direction == "<=" else value < bound if direction == "<" else value >= bound
+        print(f"  {label}: {value:.2f}x (goal {direction} {bound}x) {'met' if met else 'NOT met'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run every case against both servers and print the comparison."""
     p = argparse.ArgumentParser(prog="python -m tools.serve_bench", description=__doc__.split("\n\n")[0])
@@ -212,8 +374,16 @@ def main(argv: list[str] | None = None) -> int:
         "--load", type=float, default=0.0, metavar="SECONDS", help="only a load test of --clients for SECONDS"
     )
     p.add_argument("--clients", type=int, default=32, help="concurrent clients of the load test")
+    p.add_argument(
+        "--overhead", action="store_true", help="only the serving-overhead goals (HTTP and gRPC against echoes)"
+    )
     p.add_argument("--json", action="store_true")
+    p.add_argument("--grpc-echo", type=int, default=None, metavar="PORT", help=argparse.SUPPRESS)
+    p.add_argument("--echo-act-dim", type=int, default=6, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.grpc_echo is not None:  # the helper process of GrpcEcho
+        asyncio.run(_grpc_echo(args.grpc_echo, args.echo_act_dim))
+        return 0
 
     from model_format import read_card
 
@@ -233,6 +403,10 @@ def main(argv: list[str] | None = None) -> int:
         "batch 256 K=1 N=4 raw": ({"model": model, "observations": batch, "steps": 1, "candidates": 4}, True),
     }
     env = {"TRFP_MODEL_DIR": str(args.model_dir), "TRFP_ACCESS_LOG": "false", "TRFP_ECHO_ACT_DIM": str(card.act_dim)}
+    if args.overhead:
+        result = overhead(args.model_dir, model, card, args.requests, env)
+        print(json.dumps(result)) if args.json else print_overhead(result)
+        return 0
     if args.load > 0:
         with Server("service.app:app", env) as service:
             result = concurrent(service.url, cases["act K=1 N=4"][0], args.clients, args.load)

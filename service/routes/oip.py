@@ -16,22 +16,17 @@ without a content type.
 from __future__ import annotations
 
 import json
-import math
 from typing import Literal
 
-import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
 
-from model_format.runtime import OnnxPolicy
-from service.core import ActingCore, observation_batch
-from service.errors import InvalidInput, OverLimit
+from service.core import ActingCore
+from service.errors import InvalidInput
 from service.schemas import ErrorBody
-from service.settings import Settings
-
-MODEL_VERSION = "1"
+from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
 
 
 class InferParameters(BaseModel):
@@ -104,77 +99,6 @@ def _core(request: Request) -> ActingCore:
     return request.app.state.core
 
 
-# Shape entries past this are refused before any product is formed (no int64 overflow).
-MAX_SHAPE_ENTRY = 1 << 20
-FP32_MAX = float(np.finfo(np.float32).max)
-
-
-def flat_numbers(data: list, limit: int) -> list[float]:
-    """``data`` flattened, each value checked to be a JSON number (no string, no boolean) that
-    a float64 holds; at most ``limit`` values are looked at."""
-    out: list[float] = []
-    stack = [iter(data)]
-    while stack:
-        for value in stack[-1]:
-            if isinstance(value, list):
-                stack.append(iter(value))
-                break
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise InvalidInput(
-                    f"data must be numbers only, got {type(value).__name__} {value!r:.40}", "inputs.0.data"
-                )
-            if isinstance(value, int) and abs(value) > FP32_MAX:
-                raise InvalidInput(f"an integer of {len(str(abs(value)))} digits is out of range", "inputs.0.data")
-            out.append(float(value))
-            if len(out) > limit:
-                raise OverLimit(f"data holds more than the {limit} values a request may carry", "inputs.0.data")
-        else:
-            stack.pop()
-    return out
-
-
-def tensor_observations(
-    policy: OnnxPolicy, settings: Settings, tensor: InferInput, binary: bytes | None = None
-) -> np.ndarray:
-    """The observations of the one input tensor, checked as ``/act`` checks its lists: the
-    shape bounded and its product formed in Python ints, the data numbers only (or exactly
-    the binary bytes the shape needs), and the declared datatype honoured (FP32 data must
-    fit a float32)."""
-    if tensor.name != "observation":
-        raise InvalidInput(f"the input is named 'observation', got {tensor.name!r}", "inputs.0.name")
-    shape = tensor.shape
-    if len(shape) not in (1, 2) or any(d < 0 or d > MAX_SHAPE_ENTRY for d in shape):
-        raise InvalidInput(
-            f"shape {shape} must be [B, obs_dim] or [obs_dim], each entry 0..{MAX_SHAPE_ENTRY}", "inputs.0.shape"
-        )
-    size = math.prod(shape)
-    limit = settings.max_batch * policy.card.obs_dim
-    if size > limit:
-        raise OverLimit(f"shape {shape} holds {size} values; a request carries at most {limit}", "inputs.0.shape")
-    if binary is not None:
-        itemsize = 4 if tensor.datatype == "FP32" else 8
-        if len(binary) != size * itemsize:
-            message = (
-                f"shape {shape} of {tensor.datatype} needs {size * itemsize} bytes, binary_data_size is {len(binary)}"
-            )
-            raise InvalidInput(message, "inputs.0.parameters.binary_data_size")
-        values = np.frombuffer(binary, dtype="<f4" if itemsize == 4 else "<f8").astype(np.float64).tolist()
-    elif tensor.data is None:
-        raise InvalidInput("give the tensor's data, or its bytes with parameters.binary_data_size", "inputs.0.data")
-    else:
-        values = flat_numbers(tensor.data, limit)
-    if len(values) != size:
-        message = f"shape {shape} holds {size} values: it does not match the data ({len(values)} values)"
-        raise InvalidInput(message, "inputs.0.shape")
-    data = np.asarray(values, dtype=np.float64)
-    if tensor.datatype == "FP32" and not (np.abs(data) <= FP32_MAX).all():
-        raise InvalidInput("FP32 data must be finite float32 numbers (|x| < 3.4e38)", "inputs.0.data")
-    if shape[-1] == 0 or size == 0:
-        raise InvalidInput("the input holds no observation", "inputs.0.data")
-    rows = data.reshape(-1, shape[-1])
-    return observation_batch(policy, settings, rows.tolist(), "inputs.0.data", single=len(shape) == 1)
-
-
 router = APIRouter(prefix="/v2", tags=["open inference protocol v2"])
 
 
@@ -202,17 +126,7 @@ def ready(request: Request):
 def model_metadata(name: str, request: Request) -> dict:
     """Inputs and outputs of a model."""
     name, policy = _core(request).find_model(name)
-    card = policy.card
-    return {
-        "name": name,
-        "versions": [MODEL_VERSION],
-        "platform": "onnxruntime_onnx",
-        "inputs": [{"name": "observation", "datatype": "FP32", "shape": [-1, card.obs_dim]}],
-        "outputs": [
-            {"name": "action", "datatype": "FP32", "shape": [-1, card.act_dim]},
-            {"name": "q_value", "datatype": "FP32", "shape": [-1]},
-        ],
-    }
+    return {"name": name, "versions": [MODEL_VERSION], "platform": PLATFORM, **tensor_metadata(policy)}
 
 
 @router.get("/models/{name}/ready", responses={404: {"model": ErrorBody}})
@@ -310,14 +224,22 @@ async def infer(request: Request, name: str) -> Response:
     """Actions for the observations in the one input tensor (JSON, or Triton's binary extension)."""
     core = _core(request)
     body, binary = parse_infer_request(await request.body(), request.headers.get("inference-header-content-length"))
-    params = body.parameters
+    params, tensor = body.parameters, body.inputs[0]
     done = await core.act(
         model=name,
         steps=params.steps,
         candidates=params.candidates,
         deterministic=params.deterministic,
         seed=params.seed,
-        observations=lambda policy: tensor_observations(policy, core.settings, body.inputs[0], binary),
+        observations=lambda policy: tensor_observations(
+            policy,
+            core.settings,
+            name=tensor.name,
+            shape=tensor.shape,
+            datatype=tensor.datatype,
+            data=tensor.data,
+            binary=binary,
+        ),
         api_key=request.headers.get("x-api-key"),
         authorization=request.headers.get("authorization"),
         disconnected=request.is_disconnected,

@@ -1,0 +1,341 @@
+"""The Open Inference Protocol v2 over gRPC (``inference.GRPCInferenceService``).
+
+Started beside the HTTP app when ``TRFP_GRPC_PORT`` is set (the convention: 8001 beside
+HTTP on 8000), on the same event loop, over the same acting core: the same models and
+reloads, sampler parameters (``steps``, ``candidates``, ``deterministic``, ``seed`` in
+the request's ``parameters``), limits, key (``x-api-key`` or ``authorization: Bearer``
+metadata) and metrics as ``/act``. Inputs come in ``raw_input_contents`` (little-endian)
+or typed ``contents``; outputs go back in ``raw_output_contents``, as Triton sends them.
+
+Refusals are gRPC status codes with the field at fault named in the details:
+INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, RESOURCE_EXHAUSTED (over a limit, and for
+a message over the size limit, refused by gRPC before it is parsed), DEADLINE_EXCEEDED.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections.abc import Awaitable, Callable
+
+import grpc
+import numpy as np
+
+from protocol import SERVICE_NAME, method_path, oip
+from service.auth import is_public, key_matches
+from service.core import ActingCore
+from service.errors import (
+    ClientGone,
+    DeadlineExceeded,
+    InvalidInput,
+    OverLimit,
+    ServiceError,
+    Unauthenticated,
+    UnknownModel,
+    UnsupportedMediaType,
+)
+from service.middleware import LATENCY, REQUESTS
+from service.tensors import MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
+
+log = logging.getLogger("trfp.service")
+
+GRPC_STATUS: dict[type[ServiceError], grpc.StatusCode] = {
+    Unauthenticated: grpc.StatusCode.UNAUTHENTICATED,
+    UnknownModel: grpc.StatusCode.NOT_FOUND,
+    UnsupportedMediaType: grpc.StatusCode.INVALID_ARGUMENT,
+    InvalidInput: grpc.StatusCode.INVALID_ARGUMENT,
+    OverLimit: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    ClientGone: grpc.StatusCode.CANCELLED,
+    DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
+}
+# Open without the key, as the HTTP health routes are.
+HEALTH_METHODS = frozenset({"ServerLive", "ServerReady"})
+# As uvicorn's --limit-concurrency in the image: RPCs past it get RESOURCE_EXHAUSTED.
+MAX_CONCURRENT_RPCS = 512
+# Request parameters: name -> the InferParameter field it must use.
+PARAMETERS = {"steps": "int", "candidates": "int", "deterministic": "bool", "seed": "int"}
+INT64_MAX = 2**63 - 1
+
+
+def grpc_status(exc: ServiceError) -> grpc.StatusCode:
+    """The gRPC status code of a domain error."""
+    return next(code for kind, code in GRPC_STATUS.items() if isinstance(exc, kind))
+
+
+def refusal(exc: ServiceError) -> str:
+    """The status details of a refusal: the field at fault, then what is wrong."""
+    return exc.message if exc.field is None else f"{exc.field}: {exc.message}"
+
+
+def metadata_key(metadata) -> tuple[str | None, str | None]:
+    """``x-api-key`` and ``authorization`` of a call's metadata pairs."""
+    found = {key: value for key, value in metadata or () if key in ("x-api-key", "authorization")}
+    return found.get("x-api-key"), found.get("authorization")
+
+
+def sampler_parameters(parameters) -> dict:
+    """``steps``, ``candidates``, ``deterministic`` and ``seed`` from the request's parameter
+    map, each of the right kind and range; any other name is refused."""
+    out: dict = {"steps": None, "candidates": None, "deterministic": True, "seed": None}
+    for name, param in parameters.items():
+        field = f"parameters.{name}"
+        if name not in PARAMETERS:
+            raise InvalidInput(f"unknown parameter {name!r}; trfp reads {', '.join(PARAMETERS)}", field)
+        kind = param.WhichOneof("parameter_choice")
+        if PARAMETERS[name] == "bool":
+            if kind != "bool_param":
+                raise InvalidInput(f"must be a bool_param, got {kind or 'nothing'}", field)
+            out[name] = param.bool_param
+            continue
+        if kind not in ("int64_param", "uint64_param"):
+            raise InvalidInput(f"must be an int64_param, got {kind or 'nothing'}", field)
+        value = getattr(param, kind)
+        low = 0 if name == "seed" else 1
+        if not low <= value <= INT64_MAX:
+            raise InvalidInput(f"must be an integer from {low} to {INT64_MAX}, got {value}", field)
+        out[name] = value
+    return out
+
+
+def input_observations(core: ActingCore, request) -> Callable:
+    """The transport's decoder for the acting core: the one input tensor, from raw bytes or
+    typed contents, checked as the HTTP OIP route checks its tensor."""
+    if len(request.inputs) != 1:
+        raise InvalidInput(f"send exactly one input tensor ('observation'), got {len(request.inputs)}", "inputs")
+    tensor = request.inputs[0]
+    if tensor.parameters:
+        raise InvalidInput("the input takes no parameters", "inputs.0.parameters")
+    raw = request.raw_input_contents
+    if len(raw) > 1:
+        raise InvalidInput(f"one input, so at most one raw_input_contents entry, got {len(raw)}", "raw_input_contents")
+    typed = None
+    wanted = {"FP32": "fp32_contents", "FP64": "fp64_contents"}.get(tensor.datatype)
+    if raw and tensor.HasField("contents"):
+        raise InvalidInput("give contents or raw_input_contents, not both", "inputs.0.contents")
+    if not raw and wanted is not None:  # another datatype is refused by name below
+        filled = [f.name for f, _ in tensor.contents.ListFields()]
+        if any(name != wanted for name in filled):
+            message = f"a {tensor.datatype} tensor's values go in contents.{wanted}, got {', '.join(filled)}"
+            raise InvalidInput(message, "inputs.0.contents")
+        typed = getattr(tensor.contents, wanted)
+
+    def decode(policy):
+        return tensor_observations(
+            policy,
+            core.settings,
+            name=tensor.name,
+            shape=tensor.shape,
+            datatype=tensor.datatype,
+            typed=typed,
+            binary=raw[0] if raw else None,
+            binary_field="raw_input_contents.0",
+        )
+
+    return decode
+
+
+def requested_outputs(request) -> list[str]:
+    """The outputs asked for, in order (both when none are named)."""
+    names = []
+    for i, out in enumerate(request.outputs):
+        if out.name not in OUTPUT_NAMES or out.name in names:
+            message = f"outputs are {' and '.join(OUTPUT_NAMES)}, each once; got {out.name!r}"
+            raise InvalidInput(message, f"outputs.{i}.name")
+        if out.parameters:
+            raise InvalidInput("trfp's outputs take no parameters", f"outputs.{i}.parameters")
+        names.append(out.name)
+    return names or list(OUTPUT_NAMES)
+
+
+class InferenceServicer:
+    """The six RPCs of the protocol that trfp serves, over the acting core."""
+
+    def __init__(self, core: ActingCore):
+        self.core = core
+
+    async def ServerLive(self, request, context):  # noqa: N802 - the protocol's RPC names
+        """The process answers."""
+        return oip.ServerLiveResponse(live=True)
+
+    async def ServerReady(self, request, context):  # noqa: N802
+        """Ready once a model is loaded."""
+        return oip.ServerReadyResponse(ready=bool(self.core.registry.models))
+
+    async def ServerMetadata(self, request, context):  # noqa: N802
+        """Server name and version."""
+        return oip.ServerMetadataResponse(name="trfp", version="0.1.0")
+
+    async def ModelReady(self, request, context):  # noqa: N802
+        """Whether the named model is loaded (an unknown one is not ready)."""
+        return oip.ModelReadyResponse(ready=request.name in self.core.registry.models)
+
+    async def ModelMetadata(self, request, context):  # noqa: N802
+        """Inputs and outputs of a model (an empty name: the default model, as ``/act``)."""
+        name, policy = self.core.find_model(request.name or None)
+        self._check_version(name, request.version, "version")
+        tensors = {
+            side: [oip.ModelMetadataResponse.TensorMetadata(**t) for t in listed]
+            for side, listed in tensor_metadata(policy).items()
+        }
+        return oip.ModelMetadataResponse(name=name, versions=[MODEL_VERSION], platform=PLATFORM, **tensors)
+
+    async def ModelInfer(self, request, context):  # noqa: N802
+        """Actions (and critic scores) for the observations of the one input tensor; an empty
+        ``model_name`` is the default model, as in ``/act``."""
+        self._check_version(request.model_name, request.model_version, "model_version")
+        params = sampler_parameters(request.parameters)
+        outputs = requested_outputs(request)
+        api_key, authorization = metadata_key(context.invocation_metadata())
+
+        async def gone() -> bool:
+            return context.cancelled()
+
+        done = await self.core.act(
+            model=request.model_name or None,
+            observations=input_observations(self.core, request),
+            api_key=api_key,
+            authorization=authorization,
+            disconnected=gone,
+            field="inputs.0.data",
+            **params,
+        )
+        result, batch = done.result, done.obs.shape[0]
+        arrays = {"action": result.actions, "q_value": result.q_values}
+        reply = oip.ModelInferResponse(model_name=done.model, model_version=MODEL_VERSION, id=request.id)
+        for key, value in (("steps", done.steps), ("candidates", done.candidates), ("nfe", result.nfe)):
+            reply.parameters[key].int64_param = int(value)
+        for name in outputs:
+            array = np.ascontiguousarray(arrays[name], dtype="<f4")
+            shape = [batch, array.shape[1]] if name == "action" else [batch]
+            reply.outputs.add(name=name, datatype="FP32", shape=shape)
+            reply.raw_output_contents.append(array.tobytes())
+        return reply
+
+    @staticmethod
+    def _check_version(name: str, version: str, field: str) -> None:
+        if version not in ("", MODEL_VERSION):
+            raise UnknownModel(f"model {name} has only version {MODEL_VERSION}, got {version!r}", field)
+
+
+class Undecodable:
+    """A request whose bytes are not the RPC's message (refused INVALID_ARGUMENT, not INTERNAL)."""
+
+    def __init__(self, message_name: str, error: Exception):
+        self.message_name, self.error = message_name, error
+
+
+def lenient_decoder(request_type: type) -> Callable[[bytes], object]:
+    """``request_type.FromString``, giving an ``Undecodable`` instead of raising: gRPC would
+    answer a deserializer's exception with INTERNAL."""
+
+    def decode(data: bytes):
+        try:
+            return request_type.FromString(data)
+        except Exception as exc:  # protobuf's DecodeError, or a nested-message error
+            return Undecodable(request_type.DESCRIPTOR.name, exc)
+
+    return decode
+
+
+def _observed(method: str, handler: Callable[..., Awaitable], instance: str) -> Callable[..., Awaitable]:
+    """The RPC with its domain errors turned into status codes, counted and timed in the
+    same metrics as the HTTP routes (route: the method path; status: the code's name), and
+    the replica named in the ``x-trfp-instance`` trailing metadata (as the HTTP header)."""
+    route = method_path(method)
+    trailer = (("x-trfp-instance", instance),)
+
+    async def rpc(request, context: grpc.aio.ServicerContext):
+        started, status = time.perf_counter(), grpc.StatusCode.OK
+        context.set_trailing_metadata(trailer)
+        try:
+            if isinstance(request, Undecodable):
+                raise InvalidInput(f"the request bytes are not a {request.message_name} message ({request.error})")
+            return await handler(request, context)
+        except ServiceError as exc:
+            status = grpc_status(exc)
+            await context.abort(status, refusal(exc))
+        except grpc.aio.AbortError:
+            raise
+        except Exception:  # a bug: logged here, a plain INTERNAL for the client (no traceback)
+            log.exception("gRPC %s failed", method)
+            status = grpc.StatusCode.INTERNAL
+            await context.abort(status, "internal error (logged by the service)")
+        finally:
+            REQUESTS.labels(route, status.name).inc()
+            LATENCY.labels(route).observe(time.perf_counter() - started)
+
+    return rpc
+
+
+class KeyGate(grpc.aio.ServerInterceptor):
+    """With a key set, every RPC but the health ones needs it, checked before the request
+    message is parsed: a call without the key costs nothing."""
+
+    def __init__(self, api_key: str | None, public_paths: list[str]):
+        self.api_key, self.public_paths = api_key, public_paths
+
+    async def intercept_service(self, continuation, details: grpc.HandlerCallDetails):
+        """Pass the call on, or answer UNAUTHENTICATED without reading its message."""
+        method = details.method.rsplit("/", 1)[-1]
+        if self.api_key is None or method in HEALTH_METHODS or is_public(details.method, self.public_paths):
+            return await continuation(details)
+        if key_matches(self.api_key, *metadata_key(details.invocation_metadata)):
+            return await continuation(details)
+        REQUESTS.labels(details.method, grpc.StatusCode.UNAUTHENTICATED.name).inc()
+
+        async def refuse(_request: bytes, context: grpc.aio.ServicerContext):
+            await context.abort(
+                grpc.StatusCode.UNAUTHENTICATED,
+                "missing or wrong API key (send x-api-key or authorization: Bearer metadata)",
+            )
+
+        return grpc.unary_unary_rpc_method_handler(refuse)  # no deserializer: the bytes stay unread
+
+
+def service_handler(core: ActingCore) -> grpc.GenericRpcHandler:
+    """The protocol's service: each RPC decoded and encoded with the protocol's messages."""
+    servicer = InferenceServicer(core)
+    handlers = {
+        name: grpc.unary_unary_rpc_method_handler(
+            _observed(name, getattr(servicer, name), core.settings.instance),
+            request_deserializer=lenient_decoder(request_type),
+            response_serializer=response_type.SerializeToString,
+        )
+        for name, (request_type, response_type) in oip.METHODS.items()
+    }
+    return grpc.method_handlers_generic_handler(SERVICE_NAME, handlers)
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Refuse, in one line (``SystemExit``), a gRPC address that cannot be bound, before the
+    app starts (a failure inside the lifespan would print a traceback)."""
+    try:
+        with socket.create_server((host, port)):
+            pass
+    except OSError as exc:
+        raise SystemExit(f"TRFP_GRPC_PORT: cannot listen on {host}:{port} ({exc.strerror or exc})") from None
+
+
+async def start_grpc_server(core: ActingCore, host: str, port: int, max_message_bytes: int) -> grpc.aio.Server:
+    """The gRPC server listening on ``host:port``; a port that cannot be bound is refused
+    in one line (``SystemExit``), as a bad setting is."""
+    settings = core.settings
+    key = settings.api_key.get_secret_value() if settings.api_key else None
+    server = grpc.aio.server(
+        interceptors=[KeyGate(key, settings.public_paths)],
+        maximum_concurrent_rpcs=MAX_CONCURRENT_RPCS,
+        options=[
+            ("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.so_reuseport", 0),  # a second server on a taken port fails, not shares it
+        ],
+    )
+    server.add_generic_rpc_handlers((service_handler(core),))
+    try:
+        server.add_insecure_port(f"{host}:{port}")
+    except RuntimeError as exc:
+        raise SystemExit(f"TRFP_GRPC_PORT: cannot listen on {host}:{port} ({exc})") from None
+    await server.start()
+    log.info("gRPC (Open Inference Protocol v2) on %s:%d", host, port)
+    return server

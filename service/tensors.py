@@ -1,0 +1,129 @@
+"""The Open Inference Protocol's one input tensor, checked into observations.
+
+Shared by both OIP transports (HTTP ``/v2/models/{name}/infer`` and gRPC ``ModelInfer``):
+the tensor is named ``observation``, FP32 (or FP64), shape ``[B, obs_dim]`` or
+``[obs_dim]``, and its values arrive as nested JSON numbers, as typed values (gRPC
+``contents``) or as raw little-endian bytes (Triton's binary extension, gRPC
+``raw_input_contents``). Every refusal names the field at fault, as ``/act`` does.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from model_format.runtime import OnnxPolicy
+from service.errors import InvalidInput, OverLimit
+from service.settings import Settings
+
+INPUT_NAME = "observation"
+OUTPUT_NAMES = ("action", "q_value")
+# Every model has one version; the platform is what runs it.
+MODEL_VERSION = "1"
+PLATFORM = "onnxruntime_onnx"
+# Little-endian numpy dtype of each datatype the input may have.
+DATATYPES = {"FP32": "<f4", "FP64": "<f8"}
+# Shape entries past this are refused before any product is formed (no int64 overflow).
+MAX_SHAPE_ENTRY = 1 << 20
+FP32_MAX = float(np.finfo(np.float32).max)
+FIELD = "inputs.0"
+
+
+def flat_numbers(data: list, limit: int) -> list[float]:
+    """``data`` flattened, each value checked to be a JSON number (no string, no boolean) that
+    a float64 holds; at most ``limit`` values are looked at."""
+    out: list[float] = []
+    stack = [iter(data)]
+    while stack:
+        for value in stack[-1]:
+            if isinstance(value, list):
+                stack.append(iter(value))
+                break
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise InvalidInput(
+                    f"data must be numbers only, got {type(value).__name__} {value!r:.40}", f"{FIELD}.data"
+                )
+            if isinstance(value, int) and abs(value) > FP32_MAX:
+                raise InvalidInput(f"an integer of {len(str(abs(value)))} digits is out of range", f"{FIELD}.data")
+            out.append(float(value))
+            if len(out) > limit:
+                raise OverLimit(f"data holds more than the {limit} values a request may carry", f"{FIELD}.data")
+        else:
+            stack.pop()
+    return out
+
+
+def tensor_observations(
+    policy: OnnxPolicy,
+    settings: Settings,
+    *,
+    name: str,
+    shape: Sequence[int],
+    datatype: str,
+    data: list | None = None,
+    typed: Sequence[float] | None = None,
+    binary: bytes | None = None,
+    binary_field: str = f"{FIELD}.parameters.binary_data_size",
+) -> np.ndarray:
+    """The observations [B, obs_dim] float32 of the input tensor, from exactly one of
+    ``data`` (nested JSON numbers), ``typed`` (flat typed values) or ``binary`` (raw bytes).
+
+    The shape is bounded and its product formed in Python ints before any value is read;
+    binary bytes must be exactly what the shape needs; FP32 values must fit a float32.
+    """
+    if name != INPUT_NAME:
+        raise InvalidInput(f"the input is named {INPUT_NAME!r}, got {name!r}", f"{FIELD}.name")
+    if datatype not in DATATYPES:
+        raise InvalidInput(f"datatype must be FP32 or FP64, got {datatype!r}", f"{FIELD}.datatype")
+    shape = list(shape)
+    if len(shape) not in (1, 2) or any(d < 0 or d > MAX_SHAPE_ENTRY for d in shape):
+        raise InvalidInput(
+            f"shape {shape} must be [B, obs_dim] or [obs_dim], each entry 0..{MAX_SHAPE_ENTRY}", f"{FIELD}.shape"
+        )
+    size = math.prod(shape)
+    limit = settings.max_batch * policy.card.obs_dim
+    if size > limit:
+        raise OverLimit(f"shape {shape} holds {size} values; a request carries at most {limit}", f"{FIELD}.shape")
+    if binary is not None:
+        itemsize = np.dtype(DATATYPES[datatype]).itemsize
+        if len(binary) != size * itemsize:
+            raise InvalidInput(
+                f"shape {shape} of {datatype} needs {size * itemsize} bytes, got {len(binary)}", binary_field
+            )
+        values = np.frombuffer(binary, dtype=DATATYPES[datatype])
+    elif typed is not None:
+        values = np.asarray(typed, dtype=np.float32 if datatype == "FP32" else np.float64)
+    elif data is not None:
+        values = np.asarray(flat_numbers(data, limit), dtype=np.float64)
+    else:
+        raise InvalidInput("give the tensor's data, or its bytes with parameters.binary_data_size", f"{FIELD}.data")
+    if values.size != size:
+        message = f"shape {shape} holds {size} values: it does not match the data ({values.size} values)"
+        raise InvalidInput(message, f"{FIELD}.shape")
+    if shape[-1] == 0 or size == 0:
+        raise InvalidInput("the input holds no observation", f"{FIELD}.data")
+    if shape[-1] != policy.card.obs_dim:
+        message = f"model {policy.name} expects {policy.card.obs_dim} numbers per observation, got {shape[-1]}"
+        raise InvalidInput(message, f"{FIELD}.shape")
+    rows = size // shape[-1]
+    if rows > settings.max_batch:
+        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {rows}", f"{FIELD}.shape")
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e300 becomes inf in float32: refused below
+        obs = values.reshape(rows, shape[-1]).astype(np.float32, copy=False)
+    if not np.isfinite(obs).all():
+        raise InvalidInput(f"{datatype} data must be finite float32 numbers (|x| < 3.4e38)", f"{FIELD}.data")
+    return obs
+
+
+def tensor_metadata(policy: OnnxPolicy) -> dict[str, list[dict]]:
+    """The model's inputs and outputs as the protocol lists them (``-1``: any batch size)."""
+    card = policy.card
+    return {
+        "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, card.obs_dim]}],
+        "outputs": [
+            {"name": "action", "datatype": "FP32", "shape": [-1, card.act_dim]},
+            {"name": "q_value", "datatype": "FP32", "shape": [-1]},
+        ],
+    }
