@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -142,6 +143,8 @@ class ModelCard(_Strict):
             raise ValueError("action.low and action.high must each have act_dim values")
         if any(lo >= hi for lo, hi in zip(self.action.low, self.action.high)):
             raise ValueError("action.low must be below action.high in every dimension")
+        if not all(math.isfinite(v) for v in (*self.action.low, *self.action.high)):
+            raise ValueError("action.low and action.high must be finite (the action box is squashed into them)")
         return self
 
     @property

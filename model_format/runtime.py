@@ -134,6 +134,7 @@ class OnnxPolicy:
         high = np.asarray(self.card.action.high, np.float32)
         self.low, self.high = low, high
         self.scale, self.bias = (high - low) / 2, (high + low) / 2
+        self._plans: dict[tuple[int, bool], list[Step]] = {}
 
     @property
     def name(self) -> str:
@@ -141,8 +142,13 @@ class OnnxPolicy:
         return self.folder.name
 
     def plan(self, steps: int, deterministic: bool) -> list[Step]:
-        """The sampler steps of a request (``model_format.transport_plan``)."""
-        return transport_plan(steps, self.card.sampler, stochastic=not deterministic)
+        """The sampler steps of a request (``model_format.transport_plan``), made once per
+        setting (a request asks for it several times; the card never changes)."""
+        key = (steps, deterministic)
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plans[key] = transport_plan(steps, self.card.sampler, stochastic=not deterministic)
+        return plan
 
     def noise(
         self, batch: int, steps: int, candidates: int, deterministic: bool, seed: int | None

@@ -136,8 +136,12 @@ class ActingCore:
 def check_outputs(policy: OnnxPolicy, result: Actions, field: str, single: bool) -> None:
     """Actions that are not finite or leave the box (extreme observations) are the client's
     to see, naming the observation, never a 200."""
-    bad = ~np.isfinite(result.actions).all(axis=1) | ~np.isfinite(result.q_values)
-    bad |= ((result.actions < policy.low) | (result.actions > policy.high)).any(axis=1)
+    # NaN fails both comparisons, so one pass checks finiteness and the box (the box's
+    # bounds are finite: the card refuses others).
+    inside = (result.actions >= policy.low) & (result.actions <= policy.high)
+    if inside.all() and np.isfinite(result.q_values).all():
+        return
+    bad = ~inside.all(axis=1) | ~np.isfinite(result.q_values)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         where = field if single else f"{field}.{row}"

@@ -323,7 +323,8 @@ async def start_grpc_server(core: ActingCore, host: str, port: int, max_message_
     settings = core.settings
     key = settings.api_key.get_secret_value() if settings.api_key else None
     server = grpc.aio.server(
-        interceptors=[KeyGate(key, settings.public_paths)],
+        # Interceptors cost every call: the gate is there only when a key is set.
+        interceptors=[KeyGate(key, settings.public_paths)] if key is not None else None,
         maximum_concurrent_rpcs=MAX_CONCURRENT_RPCS,
         options=[
             ("grpc.max_receive_message_length", max_message_bytes),

@@ -76,3 +76,20 @@ class ErrorBody(BaseModel):
 
     error: str
     detail: list[dict] = []
+
+
+def inline_refs(schema: dict) -> dict:
+    """A JSON schema with its ``$defs`` substituted in place (the route reads its body itself,
+    so FastAPI does not list these models among the OpenAPI components)."""
+    defs = schema.pop("$defs", {})
+
+    def resolve(node):
+        if isinstance(node, dict):
+            if "$ref" in node:
+                return resolve(defs[node["$ref"].rsplit("/", 1)[-1]])
+            return {k: resolve(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [resolve(v) for v in node]
+        return node
+
+    return resolve(schema)

@@ -53,6 +53,8 @@ def test_changed_file_fails_the_sha256_check(model_dir):
     [
         (lambda c: c.update(format_version=99), "format_version 99 is not supported"),
         (lambda c: c["action"].update(low=[0.0]), "act_dim values"),
+        (lambda c: c["action"].update(high=[float("inf"), 1.0]), "must be finite"),
+        (lambda c: c["action"].update(low=[1.0, -1.0]), "below action.high"),
         (lambda c: c["sampler"].update(tail=9), "tail L=9 exceeds steps K=4"),
         (lambda c: c.update(unexpected=1), "unexpected"),
         (lambda c: c.pop("obs_dim"), "obs_dim"),

@@ -80,7 +80,7 @@ def test_actions_stay_inside_the_bounds(client, deterministic):
         ({"observation": ["a", 1]}, 422, "observation.0", "valid number"),
         ({"observation": [[1, 2], 3]}, 422, "observation.0", "valid number"),
         ({"observation": [True, 1]}, 422, "observation.0", "valid number"),
-        ({"observation": {"x": 1}}, 422, "observation", "valid list"),
+        ({"observation": {"x": 1}}, 422, "observation", "valid array"),
         ({"observation": [1e300, 1]}, 422, "observation", "finite float32"),
         ({"observations": []}, 422, "body", "at least one observation"),
         ({}, 422, "body", "exactly one of 'observation'"),

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Query, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
+from pydantic import ValidationError
 
 from service.core import RAW_TYPE, ActingCore, observation_batch, raw_observations
 from service.errors import UnsupportedMediaType
-from service.schemas import ActRequest, ActResponse, ErrorBody
+from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
 
 router = APIRouter(tags=["act"])
 
@@ -16,12 +18,33 @@ def _core(request: Request) -> ActingCore:
     return request.app.state.core
 
 
+def parse_act_request(raw: bytes) -> ActRequest:
+    """The body, parsed and validated in one pass by pydantic's Rust core; refusals are
+    the same 422s that FastAPI gives, each field named under ``body``."""
+    try:
+        return ActRequest.model_validate_json(raw)
+    except ValidationError as exc:
+        raise RequestValidationError([e | {"loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+
+
 # /act first: routes are matched in order, and it is the hot one.
-@router.post("/act", response_model=ActResponse, responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}})
-async def act(request: Request, body: ActRequest) -> Response:
+@router.post(
+    "/act",
+    response_model=ActResponse,
+    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
+    openapi_extra={
+        "requestBody": {
+            "content": {"application/json": {"schema": inline_refs(ActRequest.model_json_schema())}},
+            "required": True,
+        }
+    },
+)
+async def act(request: Request) -> Response:
     """Sample actions for one observation or a batch."""
-    # The hot path: no dependencies to solve and no second validation of the reply
-    # (FastAPI would re-validate a returned model); pydantic's Rust core writes the JSON.
+    # The hot path: the route reads its own body (no dependencies for FastAPI to solve, no
+    # JSON decoded twice) and sends its own reply (FastAPI would re-validate a returned
+    # model); pydantic's Rust core reads and writes the JSON.
+    body = parse_act_request(await request.body())
     core = _core(request)
     single = body.observation is not None
     field = "observation" if single else "observations"

@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Valida
 
 from service.core import ActingCore
 from service.errors import InvalidInput
-from service.schemas import ErrorBody
+from service.schemas import ErrorBody, inline_refs
 from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
 
 
@@ -134,23 +134,6 @@ def model_ready(name: str, request: Request) -> dict:
     """A loaded model is ready."""
     name, _ = _core(request).find_model(name)
     return {"name": name, "ready": True}
-
-
-def inline_refs(schema: dict) -> dict:
-    """A JSON schema with its ``$defs`` substituted in place (the route reads its body itself,
-    so FastAPI does not list these models among the OpenAPI components)."""
-    defs = schema.pop("$defs", {})
-
-    def resolve(node):
-        if isinstance(node, dict):
-            if "$ref" in node:
-                return resolve(defs[node["$ref"].rsplit("/", 1)[-1]])
-            return {k: resolve(v) for k, v in node.items()}
-        if isinstance(node, list):
-            return [resolve(v) for v in node]
-        return node
-
-    return resolve(schema)
 
 
 def parse_infer_request(raw: bytes, header_length: str | None) -> tuple[InferRequest, bytes | None]:
