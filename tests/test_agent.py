@@ -15,7 +15,7 @@ torch.manual_seed(0)
 
 
 def _agent(**overrides) -> TRFPAgent:
-    config = TrainConfig(hidden_sizes=(16, 16), **overrides)
+    config = TrainConfig(**{"hidden_sizes": (16, 16)} | overrides)
     return TRFPAgent(config, 3, torch.full((2,), -2.0).numpy(), torch.full((2,), 2.0).numpy(), torch.device("cpu"))
 
 
@@ -43,3 +43,67 @@ def test_tail_off_ablation_still_trains_the_actor():
         u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
     agent.actor_loss(obs, u0, u_cut)[0].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
+
+
+def _fixed_batch(n: int = 64):
+    from training.buffer import Batch
+
+    g = torch.Generator().manual_seed(3)
+    return Batch(
+        torch.randn(n, 3, generator=g),
+        torch.rand(n, 2, generator=g) * 4 - 2,
+        torch.randn(n, generator=g),
+        torch.randn(n, 3, generator=g),
+        (torch.rand(n, generator=g) < 0.1).float(),
+    )
+
+
+@pytest.mark.parametrize("prefix_network", ["shared", "separate"])
+def test_a_bf16_update_moves_the_losses_as_fp32_does(prefix_network):
+    # Same seed, same batch, 20 updates: bf16 compute (fp32 masters) tracks fp32 within 2%
+    # of each loss's scale, and the masters and Adam state stay fp32.
+    batch, runs = _fixed_batch(), {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        agent = _agent(precision=precision, prefix_network=prefix_network, hidden_sizes=(64, 64))
+        history = []
+        for _ in range(20):
+            metrics = agent.update(batch)
+            history.append([float(metrics[k]) for k in ("losses/critic", "losses/actor", "losses/fm")])
+        runs[precision] = (agent, torch.tensor(history))
+    (_, fp32), (agent16, bf16) = runs["fp32"], runs["bf16"]
+    scale = fp32.abs().amax(dim=0)
+    assert ((bf16 - fp32).abs().amax(dim=0) <= 0.02 * scale).all(), (fp32[-1], bf16[-1])
+    assert not torch.allclose(fp32[0], fp32[-1])  # the losses did move
+    assert all(p.dtype == torch.float32 for p in agent16.actor.parameters())
+    state = agent16.critic_opt.state_dict()["state"]
+    assert all(s["exp_avg"].dtype == torch.float32 for s in state.values())
+    # The bf16 working copies hold the masters as they are after the last step.
+    for copy in (agent16.compute.critic, agent16.compute.critic_target, agent16.compute.fields.sde):
+        for master, working in zip(copy.masters, copy.working):
+            assert working.dtype == torch.bfloat16 and torch.equal(working, master.detach().to(torch.bfloat16))
+    assert agent16.compute.fields.separate == (prefix_network == "separate")
+
+
+def test_bf16_runs_the_matmuls_in_bf16_and_keeps_the_rest_fp32():
+    from training.networks import FlowActor, TwinCritic
+    from training.precision import Bf16Copy
+
+    actor, critic = FlowActor(3, 2, (16, 16)), TwinCritic(3, 2, (16, 16))
+    obs, u, t = torch.randn(5, 3), torch.randn(5, 2), torch.rand(5, 1)
+    velocity, log_sigma = Bf16Copy(actor)(obs, u, t)
+    q = Bf16Copy(critic)(obs, u)
+    assert velocity.dtype == log_sigma.dtype == q.dtype == torch.float32
+    ref_velocity, _ = actor(obs, u, t)
+    assert torch.allclose(velocity, ref_velocity, atol=0.05) and not torch.equal(velocity, ref_velocity)
+    assert torch.allclose(q, critic(obs, u), atol=0.05)
+
+
+def test_precision_auto_follows_the_hardware(monkeypatch):
+    from training import precision
+
+    monkeypatch.setattr(precision, "cpu_bf16_matmul", lambda: True)
+    assert precision.resolve_precision("auto", torch.device("cpu")) == "bf16"
+    monkeypatch.setattr(precision, "cpu_bf16_matmul", lambda: False)
+    assert precision.resolve_precision("auto", torch.device("cpu")) == "fp32"
+    assert precision.resolve_precision("bf16", torch.device("cpu")) == "bf16"

@@ -63,6 +63,24 @@ def test_resume_continues_the_run_with_its_buffer(tmp_path):
     assert [int(r["step"]) for r in read_metrics(tmp_path / "run")] == [200, 400]
 
 
+def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
+    out = tmp_path / "run"
+    run_module("training.train", *TINY, "--steps", "200", "--precision", "bf16", "--out", str(out), check=True)
+    assert json.loads((out / "config.json").read_text())["precision"] == "bf16"
+    state = load_checkpoint(out)
+    assert all(v.dtype == torch.float32 for v in state.agent["actor"].values())  # fp32 masters are saved
+    run_module("training.train", *TINY, "--steps", "400", "--precision", "fp32", "--out", str(out), "--resume",
+               check=True)  # fmt: skip
+    assert load_checkpoint(out).step == 400
+    run_module("training.export", str(out), "--out", str(tmp_path / "model"), check=True)
+    auto = tmp_path / "auto"
+    run_module("training.train", *TINY, "--steps", "200", "--precision", "auto", "--out", str(auto), check=True)
+    from training.precision import cpu_bf16_matmul
+
+    expected = "bf16" if cpu_bf16_matmul() else "fp32"
+    assert json.loads((auto / "config.json").read_text())["precision"] == expected
+
+
 def test_sigterm_writes_a_checkpoint_and_resume_finishes(tmp_path):
     out = tmp_path / "run"
     args = [*TINY, "--steps", "100000", "--checkpoint-every", "100", "--out", str(out)]

@@ -3,8 +3,10 @@
     python -m tools.train_bench [--env Hopper-v5] [--json]
 
 Times, at the paper's sizes (3x256 Mish, batch 256, one update per env step), the TRFP
-update alone and whole training steps (env step + acting + update), then the same for
-Stable-Baselines3 SAC with the same network sizes, batch and update ratio. Prints
+update alone and whole training steps (env step + acting + update), in fp32 and with
+``--precision bf16``, then the same for Stable-Baselines3 SAC with the same network
+sizes, batch and update ratio; the goals are fp32 >= 1.2x and bf16 >= 2.0x SAC's env
+steps/s. Prints
 updates/s, env steps/s, the ratio, the FLOP count of one TRFP update and the achieved
 GFLOP/s.
 """
@@ -27,6 +29,7 @@ from training.config import TrainConfig
 from training.flow import gradient_cut
 from training.numerics import flush_subnormals
 from training.onnx_graphs import load_onnx_weights
+from training.precision import cpu_bf16_matmul
 
 
 def mlp_macs(sizes: list[int]) -> int:
@@ -68,13 +71,16 @@ def fill(buffer: ReplayBuffer, env, n: int, seed: int) -> np.ndarray:
     return obs
 
 
-def bench_trfp(env_id: str, updates: int, steps: int, warmup: int, weights: Path | None = None) -> dict:
+def bench_trfp(
+    env_id: str, updates: int, steps: int, warmup: int, weights: Path | None = None, precision: str = "fp32"
+) -> dict:
     """TRFP updates/s on a filled buffer, then env steps/s of the full training step.
 
     ``weights``: a model folder whose trained actor and critics the networks start from
     (trained values are where subnormal floats appear; fresh networks have none).
+    ``precision``: the update's compute (``--precision`` of the trainer).
     """
-    config = TrainConfig(env=env_id)
+    config = TrainConfig(env=env_id, precision=precision)
     env = make_env(env_id, seed=0)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(0)
@@ -82,6 +88,7 @@ def bench_trfp(env_id: str, updates: int, steps: int, warmup: int, weights: Path
     if weights is not None:
         load_onnx_weights(weights / ACTOR_FILE, weights / CRITIC_FILE, agent.actor, agent.critic)
         agent.critic_target.load_state_dict(agent.critic.state_dict())
+        agent.refresh_compute()
     buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
     obs = fill(buffer, env, 2_000, seed=0)
     for _ in range(warmup):
@@ -106,6 +113,32 @@ def bench_trfp(env_id: str, updates: int, steps: int, warmup: int, weights: Path
         "update_flops": flops,
         "achieved_gflops": flops / update_s / 1e9,
     }
+
+
+def interleaved_updates(env_id: str, updates: int, warmup: int, chunks: int = 10) -> dict[str, float]:
+    """Updates/s of fp32 and bf16 TRFP measured in alternating chunks on the same buffer,
+    the median chunk of each: on a shared machine whose speed drifts by 30% within a
+    minute, back-to-back runs compare the drift, not the precisions."""
+    env = make_env(env_id, seed=0)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
+    fill(buffer, env, 2_000, seed=0)
+    agents = {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        config = TrainConfig(env=env_id, precision=precision)
+        agents[precision] = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
+        for _ in range(warmup):
+            agents[precision].update(buffer.sample(config.batch_size))
+    per_chunk = max(1, updates // chunks)
+    seconds: dict[str, list[float]] = {name: [] for name in agents}
+    for _ in range(chunks):
+        for name, agent in agents.items():
+            started = time.perf_counter()
+            for _ in range(per_chunk):
+                agent.update(buffer.sample(256))
+            seconds[name].append((time.perf_counter() - started) / per_chunk)
+    return {name: 1.0 / float(np.median(times)) for name, times in seconds.items()}
 
 
 def bench_sac(env_id: str, updates: int, steps: int, warmup: int) -> dict:
@@ -168,17 +201,24 @@ def main(argv: list[str] | None = None) -> int:
     if weights is not None and load_card(weights).env_id != args.env:
         p.error(f"--trained-weights {weights} was trained on another env than {args.env}")
     trfp = bench_trfp(args.env, args.updates, args.steps, args.warmup)
+    bf16 = bench_trfp(args.env, args.updates, args.steps, args.warmup, precision="bf16")
     trained = bench_trfp(args.env, args.updates, args.steps, args.warmup, weights) if weights else None
     sac = bench_sac(args.env, args.updates, args.steps, args.warmup)
+    paired = interleaved_updates(args.env, args.updates, args.warmup)
     result = {
         "env": args.env,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "subnormals_flushed": flushed,
+        "cpu_bf16_matmul": cpu_bf16_matmul(),
         "trfp": trfp,
+        "trfp_bf16": bf16,
         "sac": sac,
         "update_ratio": trfp["updates_per_s"] / sac["updates_per_s"],
         "env_step_ratio": trfp["env_steps_per_s"] / sac["env_steps_per_s"],
+        "bf16_env_step_ratio": bf16["env_steps_per_s"] / sac["env_steps_per_s"],
+        "interleaved_updates_per_s": paired,
+        "interleaved_bf16_over_fp32": paired["bf16"] / paired["fp32"],
     }
     if trained:
         result.update(
@@ -197,6 +237,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'':24}{'TRFP':>12}{'SB3 SAC':>12}{'ratio':>8}")
     for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
         print(f"{name:24}{trfp[key]:12.1f}{sac[key]:12.1f}{trfp[key] / sac[key]:8.2f}")
+    hardware = "in hardware" if result["cpu_bf16_matmul"] else "NOT in hardware on this CPU"
+    print(f"TRFP --precision bf16 (bf16 matmuls {hardware}):")
+    for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
+        print(f"{name:24}{bf16[key]:12.1f}{sac[key]:12.1f}{bf16[key] / sac[key]:8.2f}")
+    print(
+        f"updates/s measured in alternating chunks (median): fp32 {paired['fp32']:.1f}, bf16 {paired['bf16']:.1f}, "
+        f"bf16/fp32 {result['interleaved_bf16_over_fp32']:.2f}"
+    )
+    for label, ratio, goal in (("fp32", result["env_step_ratio"], 1.2), ("bf16", result["bf16_env_step_ratio"], 2.0)):
+        print(f"goal: {label} TRFP env steps/s >= {goal}x SAC's: {ratio:.2f}x, {'met' if ratio >= goal else 'NOT met'}")
     if trained:
         print(f"TRFP from the trained weights of {weights} (fresh SAC beside it):")
         for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -21,6 +22,15 @@ from training.flow import (
     stochastic_tail,
 )
 from training.networks import FlowActor, TwinCritic, VelocityFields
+from training.precision import Bf16Copy
+
+
+class Compute(NamedTuple):
+    """The networks an update runs: the fp32 modules, or their bf16 working copies."""
+
+    fields: VelocityFields
+    critic: TwinCritic | Bf16Copy
+    critic_target: TwinCritic | Bf16Copy
 
 
 def build_actors(config: TrainConfig, obs_dim: int, act_dim: int) -> tuple[FlowActor, FlowActor | None]:
@@ -93,6 +103,16 @@ class TRFPAgent:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
 
+        # What the update's forward and backward passes run on: the fp32 modules, or bf16
+        # working copies of them (training.precision); acting, evaluation, diagnostics and
+        # export use the fp32 modules (``self.modules``).
+        self.modules = Compute(self.fields, self.critic, self.critic_target)
+        self.compute = self.modules
+        if config.precision == "bf16":
+            ode = Bf16Copy(self.fields.ode)
+            sde = ode if not self.fields.separate else Bf16Copy(self.fields.sde)
+            self.compute = Compute(VelocityFields(ode, sde), Bf16Copy(self.critic), Bf16Copy(self.critic_target))
+
         self.sampler = build_sampler(config)
         train_plan = transport_plan(config.flow_steps, self.sampler, stochastic=True)
         cut = gradient_cut(config.flow_steps, config.tail_steps)
@@ -106,16 +126,17 @@ class TRFPAgent:
         return self.log_alpha.exp()
 
     def _sample(
-        self, obs: torch.Tensor, u_cut: torch.Tensor, u0: torch.Tensor
+        self, obs: torch.Tensor, u_cut: torch.Tensor, u0: torch.Tensor, fields: VelocityFields | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The tail of the hybrid sampler from the detached prefix state ``u_cut``.
 
         Returns the action, its surrogate log-likelihood in action space
         (log N(u0) + tail transitions - log|det d a / d u_K|), the end state u_K, and the
-        first tail velocity.
+        first tail velocity. ``fields``: the update's compute (default: the fp32 modules).
         """
         eps = torch.randn(len(self.tail_plan), *u_cut.shape, device=self.device)
-        u_end, tail_log_prob, first_velocity = stochastic_tail(self.fields, obs, u_cut, self.tail_plan, eps)
+        fields = fields or self.fields
+        u_end, tail_log_prob, first_velocity = stochastic_tail(fields, obs, u_cut, self.tail_plan, eps)
         log_prob = tail_log_prob - squash_log_det(u_end, self.action_scale)
         if self.config.surrogate_u0:  # the ablation --no-surrogate-u0 leaves it out
             log_prob = log_prob + standard_normal_log_prob(u0)
@@ -141,7 +162,7 @@ class TRFPAgent:
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One TRFP update (Algorithm 1, lines 6-12); returns detached metrics."""
-        cfg, n = self.config, batch.obs.shape[0]
+        cfg, n, compute = self.config, batch.obs.shape[0], self.compute
 
         # The deterministic prefix of s (actor loss) and s' (critic target) in one pass;
         # it carries no gradient (Sec. 4.3), and it is also the straightening target's
@@ -149,28 +170,30 @@ class TRFPAgent:
         with torch.no_grad():
             obs_both = torch.cat([batch.obs, batch.next_obs])
             u0_both = torch.randn(2 * n, self.act_dim, device=self.device)
-            u_cut_both = integrate(self.fields, obs_both, u0_both, self.prefix_plan)
+            u_cut_both = integrate(compute.fields, obs_both, u0_both, self.prefix_plan)
             u0, next_u0 = u0_both[:n], u0_both[n:]
             u_cut, next_u_cut = u_cut_both[:n], u_cut_both[n:]
 
             # Critic target with the surrogate log-likelihood (line 7).
-            next_action, next_log_prob, _, _ = self._sample(batch.next_obs, next_u_cut, next_u0)
+            next_action, next_log_prob, _, _ = self._sample(batch.next_obs, next_u_cut, next_u0, compute.fields)
             target = losses.soft_bellman_target(
                 batch.reward,
                 batch.terminated,
-                self.critic_target(batch.next_obs, next_action),
+                compute.critic_target(batch.next_obs, next_action),
                 next_log_prob,
                 self.alpha,
                 cfg.gamma,
             )
 
         # Critics (line 7) and their targets (line 8).
-        critic_loss, metrics = losses.critic_loss(self.critic, batch.obs, batch.action, target)
+        critic_loss, metrics = losses.critic_loss(compute.critic, batch.obs, batch.action, target)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_opt.step()
+        self._step(self.critic_opt, compute.critic)
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
+        if compute is not self.modules:
+            compute.critic_target.refresh()
 
         # Actor: truncated RL loss through the tail (line 9) plus straightening (line 10).
         # With a separate prefix the two terms reach disjoint networks: L_trunc trains
@@ -181,9 +204,9 @@ class TRFPAgent:
         if self.ode_opt is not None:
             self.ode_opt.zero_grad(set_to_none=True)
         total.backward()
-        self.actor_opt.step()
+        self._step(self.actor_opt, compute.fields.sde)
         if self.ode_opt is not None:
-            self.ode_opt.step()
+            self._step(self.ode_opt, compute.fields.ode)
 
         # Temperature (line 12).
         alpha_loss, alpha_metrics = losses.alpha_loss(self.log_alpha, log_prob, self.target_entropy)
@@ -195,6 +218,16 @@ class TRFPAgent:
         metrics.update({"train/alpha": self.alpha.detach(), "train/log_prob": log_prob.detach().mean()})
         return metrics
 
+    def _step(self, optimizer: torch.optim.Optimizer, network) -> None:
+        """An optimizer step on the fp32 masters; with bf16 compute, the working copies'
+        gradients go to the masters first and the copies are refreshed after."""
+        if isinstance(network, Bf16Copy):
+            network.grads_to_masters()
+            optimizer.step()
+            network.refresh()
+        else:
+            optimizer.step()
+
     def actor_loss(
         self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
@@ -203,7 +236,7 @@ class TRFPAgent:
         Returns the total loss, the surrogate log-likelihood of the sampled actions (for
         alpha) and metrics.
         """
-        (rl_loss, metrics), fm, log_prob = self.actor_loss_terms(obs, u0, u_cut)
+        (rl_loss, metrics), fm, log_prob = self.actor_loss_terms(obs, u0, u_cut, self.compute)
         total = rl_loss
         if fm is not None:
             fm_loss, fm_metrics = fm
@@ -212,15 +245,16 @@ class TRFPAgent:
         return total, log_prob, metrics
 
     def actor_loss_terms(
-        self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor
+        self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor, compute: Compute | None = None
     ) -> tuple[tuple[torch.Tensor, dict], tuple[torch.Tensor, dict] | None, torch.Tensor]:
         """L_trunc (Eq. trunc_obj) and L_fm (Eq. lfm, None when straightening is off), unweighted,
         each as ``(loss, metrics)``; also the surrogate log-likelihood of the sampled actions.
+        ``compute``: the networks to run (default: the fp32 modules).
         """
-        cfg = self.config
+        cfg, compute = self.config, compute or self.modules
         u_cut = u_cut.detach()  # truncated gradient: nothing flows into the prefix (Sec. 4.3)
-        action, log_prob, _, first_velocity = self._sample(obs, u_cut, u0)
-        rl = losses.truncated_actor_loss(self.alpha, log_prob, self.critic(obs, action, detach=True))
+        action, log_prob, _, first_velocity = self._sample(obs, u_cut, u0, compute.fields)
+        rl = losses.truncated_actor_loss(self.alpha, log_prob, compute.critic(obs, action, detach=True))
         if not (cfg.straightening and cfg.fm_weight > 0):
             return rl, None, log_prob
         with torch.no_grad():
@@ -228,9 +262,9 @@ class TRFPAgent:
             # eps = 0, whose first step has the velocity the stochastic tail just used.
             first = self.tail_plan[0]
             u_target = u_cut + (first.t1 - first.t0) * first_velocity
-            u_target = integrate(self.fields, obs, u_target, self.tail_plan[1:])
+            u_target = integrate(compute.fields, obs, u_target, self.tail_plan[1:])
         t = torch.rand(obs.shape[0], 1, device=self.device) * self.prefix_end
-        return rl, losses.straightening_loss(self.fields.ode, obs, u0, u_target, t), log_prob
+        return rl, losses.straightening_loss(compute.fields.ode, obs, u0, u_target, t), log_prob
 
     def state_dict(self) -> dict:
         """Everything needed to continue training (networks, optimizers, alpha)."""
@@ -260,3 +294,11 @@ class TRFPAgent:
         if self.ode_actor is not None:
             self.ode_actor.load_state_dict(state["ode_actor"])
             self.ode_opt.load_state_dict(state["ode_opt"])
+        self.refresh_compute()
+
+    def refresh_compute(self) -> None:
+        """bf16 working copies made anew from the fp32 masters (after loading weights)."""
+        c = self.compute
+        for network in {c.fields.ode, c.fields.sde, c.critic, c.critic_target}:
+            if isinstance(network, Bf16Copy):
+                network.refresh()

@@ -68,6 +68,13 @@ class TrainConfig:
     eval_candidates: int = _opt(4, "N, candidates of Q-guided selection at evaluation; 1 = off")
     checkpoint_every: int = _opt(10000, "env steps between checkpoints (also at each exit)")
     device: str = _opt("auto", "torch device", choices=("auto", "cpu", "cuda"))
+    precision: str = _opt(
+        "fp32",
+        "update compute: fp32, or bf16 (forward and backward in bf16 on copies of fp32 master weights with "
+        "fp32 Adam state; targets, log-densities, losses and alpha in fp32); auto: bf16 where the CPU or GPU "
+        "multiplies bf16 in hardware (the run's config.json records the choice)",
+        choices=("auto", "fp32", "bf16"),
+    )
     threads: int = _opt(0, "torch intra-op threads (0 = torch's default)")
 
     def validate(self) -> None:
@@ -135,7 +142,7 @@ class TrainConfig:
 
 
 # Fields that may change when a run is resumed; any other difference is refused.
-RESUMABLE_FIELDS = frozenset({"steps", "device", "threads"})
+RESUMABLE_FIELDS = frozenset({"steps", "device", "threads", "precision"})
 
 
 def config_differences(saved: TrainConfig, asked: TrainConfig) -> list[str]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 # Log-sigma of the stochastic tail is squashed smoothly into this range (SAC-family code).
@@ -67,6 +68,20 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def run_mlp(layers: list[nn.Linear], x: torch.Tensor) -> torch.Tensor:
+    """Linear layers with Mish between them, on fp32 activations. With bf16 weights
+    (``--precision bf16``) each matmul runs in bf16 on a bf16 cast of its input and its
+    output comes back to fp32: bf16 matmuls run ~4x faster here, while bf16 elementwise
+    ops (Mish) run slower than fp32 ones, and fp32 keeps the time features' phase."""
+    last = len(layers) - 1
+    for i, layer in enumerate(layers):
+        w = layer.weight
+        x = F.linear(x, w, layer.bias) if w.dtype == x.dtype else F.linear(x.to(w.dtype), w, layer.bias).float()
+        if i < last:
+            x = mish(x)
+    return x
+
+
 def time_features(t: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
     """``t`` of shape [B, 1] -> [B, 1 + 2 * len(frequencies)] Fourier features.
 
@@ -105,7 +120,7 @@ class FlowActor(nn.Module):
 
     def forward(self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Return ``(velocity, log_sigma)``; ``t`` is [B, 1]; log_sigma is None without a sigma head."""
-        out = self.net(torch.cat([obs, u, time_features(t, self.frequencies)], dim=-1))
+        out = run_mlp(self.linear_layers(), torch.cat([obs, u, time_features(t, self.frequencies)], dim=-1))
         if not self.sigma_head:
             return out, None
         velocity, raw = out.split(self.act_dim, dim=-1)
@@ -162,7 +177,8 @@ class TwinCritic(nn.Module):
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             if detach:
                 w, b = w.detach(), b.detach()
-            x = torch.baddbmm(b, x, w)
+            # bf16 weights (--precision bf16): the matmul in bf16, the activations in fp32.
+            x = torch.baddbmm(b, x, w) if w.dtype == x.dtype else torch.baddbmm(b, x.to(w.dtype), w).float()
             if i < last:
                 x = mish(x)
         return x.squeeze(-1)

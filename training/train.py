@@ -39,6 +39,7 @@ from training.config import TrainConfig, add_config_arguments, config_difference
 from training.diagnostics import diagnostics
 from training.metrics import MetricsCSV, truncate_metrics
 from training.numerics import flush_subnormals
+from training.precision import resolve_precision
 from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 
 
@@ -120,9 +121,10 @@ class TrainingRun:
 
     def __init__(self, config: TrainConfig, out: Path, resume: bool = False, command: str = ""):
         config.validate()
+        self.device = resolve_device(config.device)
+        config.precision = resolve_precision(config.precision, self.device)  # recorded in config.json
         self.config, self.out, self.command = config, out, command
         self.resuming = prepare_run_dir(out, config, resume)
-        self.device = resolve_device(config.device)
         flush_subnormals()  # before torch starts its worker threads (training.numerics)
         if config.threads:
             torch.set_num_threads(config.threads)

@@ -1,0 +1,83 @@
+"""bf16 compute with fp32 master weights (``--precision bf16``).
+
+Each network keeps its fp32 parameters (the master copies, which Adam updates with fp32
+state); a ``Bf16Copy`` holds bf16 working copies of them that the update's forward and
+backward passes run on. After a backward the bf16 gradients go to the masters as fp32;
+after an optimizer step (or the critic targets' Polyak step) the working copies are
+refreshed from the masters in one foreach copy. This is not autocast: no per-op casts,
+the weights are cast once per step. Inputs are cast to bf16 where a network starts and
+its outputs back to fp32, so the flow states, the log-densities, the Bellman target, the
+losses and alpha stay fp32.
+
+bf16 matmuls pay only where the CPU has them in hardware (AMX or AVX512-BF16: measured
+~4x the fp32 rate on 512x256 layers here); elsewhere ``auto`` keeps fp32.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import torch
+from torch import nn
+
+CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16, from /proc/cpuinfo)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return any(flag in flags for flag in CPU_BF16_FLAGS)
+
+
+def resolve_precision(requested: str, device: torch.device) -> str:
+    """``fp32`` or ``bf16`` for a run: ``auto`` is bf16 on CUDA with bf16 support and on
+    CPUs with bf16 matmul hardware, fp32 elsewhere."""
+    if requested != "auto":
+        return requested
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if cpu_bf16_matmul() else "fp32"
+
+
+class Bf16Copy:
+    """A bf16 twin of a module (its parameters in bf16, its buffers as they are), called
+    like the module; the module's own fp32 parameters are the masters.
+
+    The networks cast their input to their weights' dtype where they start and their
+    output to fp32 (``FlowActor``, ``TwinCritic``): fp32 in, fp32 out. A twin, not
+    ``torch.func.functional_call`` on the masters: swapping parameters per call cost
+    more than the bf16 matmuls saved.
+    """
+
+    def __init__(self, module: nn.Module):
+        self.module = module
+        self.twin = copy.deepcopy(module).requires_grad_(False)
+        for param in self.twin.parameters():
+            param.data = param.data.to(torch.bfloat16)
+        self.twin.requires_grad_(any(p.requires_grad for p in module.parameters()))
+        self.masters = list(module.parameters())
+        self.working = list(self.twin.parameters())
+
+    def __call__(self, *args, **kwargs):
+        """The forward of the bf16 twin."""
+        return self.twin(*args, **kwargs)
+
+    def grads_to_masters(self) -> None:
+        """Move the working copies' gradients to the masters (as fp32)."""
+        for master, working in zip(self.masters, self.working):
+            if working.grad is not None:
+                master.grad = working.grad.float()
+                working.grad = None
+
+    @torch.no_grad()
+    def refresh(self) -> None:
+        """Copy the masters into the working copies (after an optimizer or Polyak step)."""
+        torch._foreach_copy_(self.working, self.masters)
+
+    def __getattr__(self, name: str):
+        # Attributes other than the forward (act_dim, sigma_head, ...) are the module's.
+        return getattr(self.module, name)
