@@ -107,3 +107,25 @@ def test_precision_auto_follows_the_hardware(monkeypatch):
     monkeypatch.setattr(precision, "cpu_bf16_matmul", lambda: False)
     assert precision.resolve_precision("auto", torch.device("cpu")) == "fp32"
     assert precision.resolve_precision("bf16", torch.device("cpu")) == "bf16"
+
+
+def test_acting_at_batch_one_runs_on_one_thread_and_restores_the_count(monkeypatch):
+    from training import agent as agent_module
+    from training.numerics import one_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with one_thread():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        seen = []
+        real_integrate = agent_module.integrate
+        monkeypatch.setattr(
+            agent_module, "integrate", lambda *a: seen.append(torch.get_num_threads()) or real_integrate(*a)
+        )
+        agent = _agent()
+        agent.explore(torch.randn(3).numpy())
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

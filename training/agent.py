@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import NamedTuple
 
@@ -22,7 +23,12 @@ from training.flow import (
     stochastic_tail,
 )
 from training.networks import FlowActor, TwinCritic, VelocityFields
+from training.numerics import one_thread
 from training.precision import Bf16Copy
+
+# Acting calls of at most this many rows (observations x candidates) run on one thread:
+# below it, splitting each small matmul over threads costs more than it saves.
+SMALL_ROWS = 64
 
 
 class Compute(NamedTuple):
@@ -144,21 +150,31 @@ class TRFPAgent:
 
     @torch.no_grad()
     def explore(self, obs: np.ndarray) -> np.ndarray:
-        """One action from the full stochastic hybrid sampler (acting while training)."""
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-        u0 = torch.randn(1, self.act_dim, device=self.device)
-        u_cut = integrate(self.fields, obs_t, u0, self.prefix_plan)
-        action, _, _, _ = self._sample(obs_t, u_cut, u0)
-        return action[0].cpu().numpy()
+        """One action from the full stochastic hybrid sampler (acting while training), on
+        one thread (batch 1: ``training.numerics.one_thread``)."""
+        with self._small_work(1):
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+            u0 = torch.randn(1, self.act_dim, device=self.device)
+            u_cut = integrate(self.fields, obs_t, u0, self.prefix_plan)
+            action, _, _, _ = self._sample(obs_t, u_cut, u0)
+            return action[0].cpu().numpy()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, n_steps: int, n_candidates: int) -> np.ndarray:
         """Evaluation action (Sec. 4.5): tail dropped, ``n_steps`` of transport, best of N."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(-1, self.obs_dim)
-        noise = torch.randn(obs_t.shape[0], n_candidates, self.act_dim, device=self.device)
-        plan = transport_plan(n_steps, self.sampler, stochastic=False)
-        actions, _ = select_actions(self.fields, self.critic, obs_t, noise, plan, self.action_scale, self.action_bias)
-        return actions.cpu().numpy().reshape(np.shape(obs)[:-1] + (self.act_dim,))
+        with self._small_work(obs_t.shape[0] * n_candidates):
+            noise = torch.randn(obs_t.shape[0], n_candidates, self.act_dim, device=self.device)
+            plan = transport_plan(n_steps, self.sampler, stochastic=False)
+            fields, critic = self.fields, self.critic
+            actions, _ = select_actions(fields, critic, obs_t, noise, plan, self.action_scale, self.action_bias)
+            return actions.cpu().numpy().reshape(np.shape(obs)[:-1] + (self.act_dim,))
+
+    def _small_work(self, rows: int):
+        """One CPU thread for calls of at most ``SMALL_ROWS`` rows (no-op on CUDA)."""
+        if self.device.type == "cpu" and rows <= SMALL_ROWS:
+            return one_thread()
+        return contextlib.nullcontext()
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One TRFP update (Algorithm 1, lines 6-12); returns detached metrics."""

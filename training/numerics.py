@@ -9,6 +9,9 @@ that small are zero for every purpose of the networks.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 
 
@@ -20,3 +23,23 @@ def flush_subnormals(enabled: bool = True) -> bool:
     threads already running (measured: no effect).
     """
     return bool(torch.set_flush_denormal(enabled))
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Torch ops on this thread alone inside the block, the thread count restored after.
+
+    For batch-1 work (acting while training, one evaluation state): splitting a tiny
+    matmul over threads costs a wake-up and a barrier per op. Measured with Hopper-v5's
+    stochastic sampler at batch 1 on 2 threads: 5.3 ms per action against 0.9 ms on one,
+    and 22 ms when other processes hold the cores (tools.train_bench, docs/throughput.md).
+    """
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
