@@ -47,6 +47,8 @@ def _label(run: Path) -> str:
         extras.append("no tail")
     if config.get("eval_candidates", 4) == 1:
         extras.append("N=1")
+    if config.get("precision", "fp32") == "bf16":
+        extras.append("bf16")
     return config["env"] + " TRFP" + (f" ({', '.join(extras)})" if extras else "")
 
 
