@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from training.kernels import compiled_mish
+
 # Log-sigma of the stochastic tail is squashed smoothly into this range (SAC-family code).
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = -5.0, 2.0
 # Fourier frequencies of the time features: [t, sin(w t), cos(w t)] with w = pi * 2^j.
@@ -43,8 +45,28 @@ def _mish_no_grad(x: torch.Tensor) -> torch.Tensor:
     return n.div_(n + 2.0).mul_(x)
 
 
+class _CompiledMishFunction(torch.autograd.Function):
+    """Mish through the compiled kernel (training.kernels): one pass forward and one
+    backward in fp32 registers, against 3 and 6 eager passes (more in bf16)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x)
+        return compiled_mish().mish_forward(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        return compiled_mish().mish_backward(x, grad)
+
+
 def mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish activation, x * tanh(softplus(x)); the cheapest path when no gradient is needed."""
+    """Mish activation, x * tanh(softplus(x)): the compiled kernel on CPU where it could
+    be built, else the cheapest eager path (no graph when no gradient is needed)."""
+    if x.device.type == "cpu" and compiled_mish() is not None:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _CompiledMishFunction.apply(x)
+        return compiled_mish().mish_forward(x)
     if torch.is_grad_enabled() and x.requires_grad:
         return _MishFunction.apply(x)
     return _mish_no_grad(x)
@@ -69,17 +91,16 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
 
 
 def run_mlp(layers: list[nn.Linear], x: torch.Tensor) -> torch.Tensor:
-    """Linear layers with Mish between them, on fp32 activations. With bf16 weights
-    (``--precision bf16``) each matmul runs in bf16 on a bf16 cast of its input and its
-    output comes back to fp32: bf16 matmuls run ~4x faster here, while bf16 elementwise
-    ops (Mish) run slower than fp32 ones, and fp32 keeps the time features' phase."""
+    """Linear layers with Mish between them; the input is cast to the weights' dtype and
+    the output comes back as fp32 (bf16 weights under ``--precision bf16``: the whole
+    network in bf16, the time features, computed before, in fp32)."""
+    x = x.to(layers[0].weight.dtype)
     last = len(layers) - 1
     for i, layer in enumerate(layers):
-        w = layer.weight
-        x = F.linear(x, w, layer.bias) if w.dtype == x.dtype else F.linear(x.to(w.dtype), w, layer.bias).float()
+        x = F.linear(x, layer.weight, layer.bias)
         if i < last:
             x = mish(x)
-    return x
+    return x.float()
 
 
 def time_features(t: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
@@ -172,13 +193,13 @@ class TwinCritic(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """Q-values [2, B]; ``detach`` uses the weights as constants (actor loss)."""
-        x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
+        # In the weights' dtype (bf16 under --precision bf16), the output back in fp32.
+        x = torch.cat([obs, action], dim=-1).to(self.weights[0].dtype).unsqueeze(0).expand(2, -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             if detach:
                 w, b = w.detach(), b.detach()
-            # bf16 weights (--precision bf16): the matmul in bf16, the activations in fp32.
-            x = torch.baddbmm(b, x, w) if w.dtype == x.dtype else torch.baddbmm(b, x.to(w.dtype), w).float()
+            x = torch.baddbmm(b, x, w)
             if i < last:
                 x = mish(x)
-        return x.squeeze(-1)
+        return x.squeeze(-1).float()

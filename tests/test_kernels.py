@@ -1,0 +1,75 @@
+"""The compiled Mish kernel (training.kernels) against the eager definition, and its fallback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from tests.conftest import REPO
+from training.kernels import compiled_mish
+
+
+def reference_mish(x: torch.Tensor) -> torch.Tensor:
+    return x * torch.tanh(torch.nn.functional.softplus(x))
+
+
+@pytest.fixture(scope="module")
+def kernel():
+    module = compiled_mish()
+    if module is None:
+        pytest.skip("the Mish kernel cannot be built here (no C++ compiler or ninja)")
+    return module
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 2e-6), (torch.bfloat16, 1.6e-2)])
+def test_forward_and_backward_match_the_definition(kernel, dtype, tol):
+    g = torch.Generator().manual_seed(0)
+    # Ordinary values, large ones (mish(x) = x), very negative ones (underflow to 0) and 0.
+    x = torch.cat([torch.randn(4096, generator=g) * 4, torch.tensor([30.0, 21.0, 0.0, -30.0, -120.0, -1e4])])
+    grad = torch.randn(x.shape, generator=g)
+    xr = x.clone().requires_grad_(True)
+    reference_mish(xr).backward(grad)
+    forward = kernel.mish_forward(x.to(dtype)).float()
+    backward = kernel.mish_backward(x.to(dtype), grad.to(dtype)).float()
+    # bf16 rounds the input too: compare with the definition at the rounded input.
+    xq = x.to(dtype).float().requires_grad_(True)
+    reference_mish(xq).backward(grad.to(dtype).float())
+    assert torch.allclose(forward, reference_mish(xq.detach()), rtol=tol, atol=tol)
+    assert torch.allclose(backward, xq.grad, rtol=tol, atol=tol)
+    if dtype == torch.float32:
+        assert torch.allclose(forward, reference_mish(x), rtol=tol, atol=tol)
+        assert torch.allclose(backward, xr.grad, rtol=tol, atol=tol)
+    assert torch.isfinite(forward).all() and torch.isfinite(backward).all()
+
+
+def test_the_mish_of_the_networks_uses_it_and_autograd_agrees(kernel):
+    from training.networks import mish
+
+    x = torch.randn(64, 32, dtype=torch.float64).float().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: mish(v.float()).double(), (x.double(),), eps=1e-3, atol=1e-3)
+    y = mish(x)
+    y.sum().backward()
+    assert y.grad_fn.__class__.__name__.startswith("_CompiledMish")
+
+
+def test_without_the_kernel_one_line_says_so_and_mish_still_works():
+    script = (
+        "import torch; from training.networks import mish; x = torch.linspace(-5, 5, 11); "
+        "print(float((mish(x) - x * torch.tanh(torch.nn.functional.softplus(x))).abs().max()))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=REPO,
+        env=os.environ | {"TRFP_NO_KERNELS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert float(proc.stdout) < 1e-5
+    lines = [line for line in proc.stderr.splitlines() if "Mish kernel" in line]
+    assert len(lines) == 1 and "TRFP_NO_KERNELS" in lines[0], proc.stderr
