@@ -85,7 +85,7 @@ def test_a_bf16_update_moves_the_losses_as_fp32_does(prefix_network):
     assert agent16.compute.fields.separate == (prefix_network == "separate")
 
 
-def test_bf16_runs_the_matmuls_in_bf16_and_keeps_the_rest_fp32():
+def test_bf16_twins_take_fp32_give_fp32_and_stay_close_to_the_masters():
     from training.networks import FlowActor, TwinCritic
     from training.precision import Bf16Copy
 

@@ -1,15 +1,16 @@
 """bf16 compute with fp32 master weights (``--precision bf16``).
 
 Each network keeps its fp32 parameters (the master copies, which Adam updates with fp32
-state); a ``Bf16Copy`` holds bf16 working copies of them that the update's forward and
-backward passes run on. After a backward the bf16 gradients go to the masters as fp32;
-after an optimizer step (or the critic targets' Polyak step) the working copies are
-refreshed from the masters in one foreach copy. This is not autocast: no per-op casts,
-the weights are cast once per step. Inputs are cast to bf16 where a network starts and
-its outputs back to fp32, so the flow states, the log-densities, the Bellman target, the
-losses and alpha stay fp32.
+state); a ``Bf16Copy`` is a bf16 twin of it that the update's forward and backward passes
+run on. After a backward the twin's gradients go to the masters as fp32; after an
+optimizer (or the critic targets' Polyak) step the twin is refreshed from the masters in
+one foreach copy. This is not autocast: no per-op casts, the weights are cast once per
+step. A network casts its input to bf16 where it starts and its output to fp32 where it
+ends (Mish in between runs through the compiled kernel of ``training.kernels``), so the
+time features, the flow states, the log-densities, the Bellman target, the losses and
+alpha stay fp32.
 
-bf16 matmuls pay only where the CPU has them in hardware (AMX or AVX512-BF16: measured
+bf16 pays only where the CPU multiplies bf16 in hardware (AMX or AVX512-BF16: matmuls
 ~4x the fp32 rate on 512x256 layers here); elsewhere ``auto`` keeps fp32.
 """
 
