@@ -83,6 +83,13 @@ def test_throughput_bench_and_update_profile_print_their_figures():
     assert result["env_step_ratio"] == pytest.approx(
         result["trfp"]["env_steps_per_s"] / result["sac"]["env_steps_per_s"]
     )
+    # bf16 and the alternating-chunk comparison of all three, which the goal lines use.
+    assert result["trfp_bf16"]["updates_per_s"] > 0
+    for case in ("fp32", "bf16", "sac"):
+        assert result["interleaved"][case]["env_steps_per_s"] > 0 and result["interleaved"][case]["updates_per_s"] > 0
+    assert result["interleaved_env_step_ratio"] == pytest.approx(
+        result["interleaved"]["fp32"]["env_steps_per_s"] / result["interleaved"]["sac"]["env_steps_per_s"]
+    )
     # The case from the shipped model's trained weights (where subnormals appear) runs by default.
     assert result["subnormals_flushed"] is True
     assert result["trained_weights"].endswith("Hopper-v5") and result["trfp_trained"]["updates_per_s"] > 0

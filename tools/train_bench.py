@@ -115,30 +115,80 @@ def bench_trfp(
     }
 
 
-def interleaved_updates(env_id: str, updates: int, warmup: int, chunks: int = 10) -> dict[str, float]:
-    """Updates/s of fp32 and bf16 TRFP measured in alternating chunks on the same buffer,
-    the median chunk of each: on a shared machine whose speed drifts by 30% within a
-    minute, back-to-back runs compare the drift, not the precisions."""
-    env = make_env(env_id, seed=0)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
-    fill(buffer, env, 2_000, seed=0)
-    agents = {}
-    for precision in ("fp32", "bf16"):
+class _TrfpCase:
+    """A TRFP agent on its own env and filled buffer, stepped in chunks."""
+
+    def __init__(self, env_id: str, precision: str, warmup: int):
+        self.env = make_env(env_id, seed=0)
+        obs_dim, act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
+        self.buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
+        self.obs = fill(self.buffer, self.env, 2_000, seed=0)
         torch.manual_seed(0)
         config = TrainConfig(env=env_id, precision=precision)
-        agents[precision] = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
-        for _ in range(warmup):
-            agents[precision].update(buffer.sample(config.batch_size))
-    per_chunk = max(1, updates // chunks)
-    seconds: dict[str, list[float]] = {name: [] for name in agents}
-    for _ in range(chunks):
-        for name, agent in agents.items():
-            started = time.perf_counter()
-            for _ in range(per_chunk):
-                agent.update(buffer.sample(256))
-            seconds[name].append((time.perf_counter() - started) / per_chunk)
-    return {name: 1.0 / float(np.median(times)) for name, times in seconds.items()}
+        space = self.env.action_space
+        self.agent = TRFPAgent(config, obs_dim, space.low, space.high, torch.device("cpu"))
+        self.updates(warmup)
+
+    def updates(self, n: int) -> None:
+        for _ in range(n):
+            self.agent.update(self.buffer.sample(256))
+
+    def steps(self, n: int) -> None:
+        for _ in range(n):
+            action = self.agent.explore(self.obs)
+            next_obs, reward, terminated, truncated, _ = self.env.step(action)
+            self.buffer.add(self.obs, action, reward, next_obs, terminated)
+            self.obs = next_obs if not (terminated or truncated) else self.env.reset()[0]
+            self.agent.update(self.buffer.sample(256))
+
+
+class _SacCase:
+    """Stable-Baselines3 SAC with TRFP's sizes, stepped in chunks."""
+
+    def __init__(self, env_id: str, warmup: int):
+        from stable_baselines3 import SAC
+
+        hidden = [256, 256, 256]
+        self.model = SAC(
+            "MlpPolicy",
+            make_env(env_id, seed=0),
+            batch_size=256,
+            learning_starts=2_000,
+            train_freq=1,
+            gradient_steps=1,
+            policy_kwargs={"net_arch": {"pi": hidden, "qf": hidden}, "activation_fn": torch.nn.Mish},
+            seed=0,
+            device="cpu",
+            verbose=0,
+        )
+        self.model.learn(total_timesteps=2_000 + warmup)
+
+    def updates(self, n: int) -> None:
+        self.model.train(gradient_steps=n, batch_size=256)
+
+    def steps(self, n: int) -> None:
+        self.model.learn(total_timesteps=n, reset_num_timesteps=False)
+
+
+def interleaved(env_id: str, updates: int, steps: int, warmup: int, chunks: int = 10) -> dict[str, dict[str, float]]:
+    """Updates/s and env steps/s of TRFP fp32, TRFP bf16 and SB3 SAC measured in
+    alternating chunks, the median chunk of each: on a shared machine whose speed drifts
+    by 30% within a minute, back-to-back runs compare the drift, not the algorithms."""
+    cases = {"fp32": _TrfpCase(env_id, "fp32", warmup), "bf16": _TrfpCase(env_id, "bf16", warmup)}
+    cases["sac"] = _SacCase(env_id, warmup)
+    out: dict[str, dict[str, float]] = {name: {} for name in cases}
+    for kind, total in (("updates", updates), ("steps", steps)):
+        per_chunk = max(1, total // chunks)
+        seconds: dict[str, list[float]] = {name: [] for name in cases}
+        for _ in range(chunks):
+            for name, case in cases.items():
+                started = time.perf_counter()
+                getattr(case, kind)(per_chunk)
+                seconds[name].append((time.perf_counter() - started) / per_chunk)
+        key = "updates_per_s" if kind == "updates" else "env_steps_per_s"
+        for name, times in seconds.items():
+            out[name][key] = 1.0 / float(np.median(times))
+    return out
 
 
 def bench_sac(env_id: str, updates: int, steps: int, warmup: int) -> dict:
@@ -204,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     bf16 = bench_trfp(args.env, args.updates, args.steps, args.warmup, precision="bf16")
     trained = bench_trfp(args.env, args.updates, args.steps, args.warmup, weights) if weights else None
     sac = bench_sac(args.env, args.updates, args.steps, args.warmup)
-    paired = interleaved_updates(args.env, args.updates, args.warmup)
+    paired = interleaved(args.env, args.updates, args.steps, args.warmup)
     result = {
         "env": args.env,
         "threads": torch.get_num_threads(),
@@ -217,8 +267,9 @@ def main(argv: list[str] | None = None) -> int:
         "update_ratio": trfp["updates_per_s"] / sac["updates_per_s"],
         "env_step_ratio": trfp["env_steps_per_s"] / sac["env_steps_per_s"],
         "bf16_env_step_ratio": bf16["env_steps_per_s"] / sac["env_steps_per_s"],
-        "interleaved_updates_per_s": paired,
-        "interleaved_bf16_over_fp32": paired["bf16"] / paired["fp32"],
+        "interleaved": paired,
+        "interleaved_env_step_ratio": paired["fp32"]["env_steps_per_s"] / paired["sac"]["env_steps_per_s"],
+        "interleaved_bf16_env_step_ratio": paired["bf16"]["env_steps_per_s"] / paired["sac"]["env_steps_per_s"],
     }
     if trained:
         result.update(
@@ -241,20 +292,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"TRFP --precision bf16 (bf16 matmuls {hardware}):")
     for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
         print(f"{name:24}{bf16[key]:12.1f}{sac[key]:12.1f}{bf16[key] / sac[key]:8.2f}")
-    print(
-        f"updates/s measured in alternating chunks (median): fp32 {paired['fp32']:.1f}, bf16 {paired['bf16']:.1f}, "
-        f"bf16/fp32 {result['interleaved_bf16_over_fp32']:.2f}"
+    print("the same three measured in alternating chunks (median chunk; the comparison that counts here):")
+    print(f"{'':24}{'TRFP fp32':>12}{'TRFP bf16':>12}{'SB3 SAC':>12}")
+    for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
+        print(f"{name:24}" + "".join(f"{paired[case][key]:12.1f}" for case in ("fp32", "bf16", "sac")))
+    goals = (
+        ("fp32", result["interleaved_env_step_ratio"], 1.2),
+        ("bf16", result["interleaved_bf16_env_step_ratio"], 2.0),
     )
-    for label, ratio, goal in (("fp32", result["env_step_ratio"], 1.2), ("bf16", result["bf16_env_step_ratio"], 2.0)):
+    for label, ratio, goal in goals:
         print(f"goal: {label} TRFP env steps/s >= {goal}x SAC's: {ratio:.2f}x, {'met' if ratio >= goal else 'NOT met'}")
-    if trained:
-        print(f"TRFP from the trained weights of {weights} (fresh SAC beside it):")
-        for key, name in (("updates_per_s", "updates/s"), ("env_steps_per_s", "env steps/s")):
-            print(f"{name:24}{trained[key]:12.1f}{sac[key]:12.1f}{trained[key] / sac[key]:8.2f}")
-        print(
-            f"trained / fresh TRFP updates/s: {result['trained_over_fresh']:.2f} "
-            "(near 1 with subnormals flushed; about 0.5 without the flush, docs/throughput.md)"
-        )
     print(f"TRFP update: {trfp['update_flops'] / 1e9:.2f} GFLOP, {trfp['achieved_gflops']:.1f} GFLOP/s achieved")
     return 0
 
