@@ -71,62 +71,27 @@ def fill(buffer: ReplayBuffer, env, n: int, seed: int) -> np.ndarray:
     return obs
 
 
-def bench_trfp(
-    env_id: str, updates: int, steps: int, warmup: int, weights: Path | None = None, precision: str = "fp32"
-) -> dict:
-    """TRFP updates/s on a filled buffer, then env steps/s of the full training step.
+class _TrfpCase:
+    """A TRFP agent on its own env and filled buffer, stepped in chunks.
 
     ``weights``: a model folder whose trained actor and critics the networks start from
     (trained values are where subnormal floats appear; fresh networks have none).
     ``precision``: the update's compute (``--precision`` of the trainer).
     """
-    config = TrainConfig(env=env_id, precision=precision)
-    env = make_env(env_id, seed=0)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    torch.manual_seed(0)
-    agent = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
-    if weights is not None:
-        load_onnx_weights(weights / ACTOR_FILE, weights / CRITIC_FILE, agent.actor, agent.critic)
-        agent.critic_target.load_state_dict(agent.critic.state_dict())
-        agent.refresh_compute()
-    buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
-    obs = fill(buffer, env, 2_000, seed=0)
-    for _ in range(warmup):
-        agent.update(buffer.sample(config.batch_size))
-    started = time.perf_counter()
-    for _ in range(updates):
-        agent.update(buffer.sample(config.batch_size))
-    update_s = (time.perf_counter() - started) / updates
 
-    started = time.perf_counter()
-    for _ in range(steps):
-        action = agent.explore(obs)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        buffer.add(obs, action, reward, next_obs, terminated)
-        obs = next_obs if not (terminated or truncated) else env.reset()[0]
-        agent.update(buffer.sample(config.batch_size))
-    step_s = (time.perf_counter() - started) / steps
-    flops = trfp_update_flops(config, obs_dim, act_dim)
-    return {
-        "updates_per_s": 1.0 / update_s,
-        "env_steps_per_s": 1.0 / step_s,
-        "update_flops": flops,
-        "achieved_gflops": flops / update_s / 1e9,
-    }
-
-
-class _TrfpCase:
-    """A TRFP agent on its own env and filled buffer, stepped in chunks."""
-
-    def __init__(self, env_id: str, precision: str, warmup: int):
+    def __init__(self, env_id: str, precision: str, warmup: int, weights: Path | None = None):
         self.env = make_env(env_id, seed=0)
         obs_dim, act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
         self.obs = fill(self.buffer, self.env, 2_000, seed=0)
         torch.manual_seed(0)
-        config = TrainConfig(env=env_id, precision=precision)
+        self.config = TrainConfig(env=env_id, precision=precision)
         space = self.env.action_space
-        self.agent = TRFPAgent(config, obs_dim, space.low, space.high, torch.device("cpu"))
+        self.agent = TRFPAgent(self.config, obs_dim, space.low, space.high, torch.device("cpu"))
+        if weights is not None:
+            load_onnx_weights(weights / ACTOR_FILE, weights / CRITIC_FILE, self.agent.actor, self.agent.critic)
+            self.agent.critic_target.load_state_dict(self.agent.critic.state_dict())
+            self.agent.refresh_compute()
         self.updates(warmup)
 
     def updates(self, n: int) -> None:
@@ -191,31 +156,32 @@ def interleaved(env_id: str, updates: int, steps: int, warmup: int, chunks: int 
     return out
 
 
+def seconds_per(run, n: int) -> float:
+    """Seconds per unit of ``run(n)``, timed once."""
+    started = time.perf_counter()
+    run(n)
+    return (time.perf_counter() - started) / n
+
+
+def bench_trfp(
+    env_id: str, updates: int, steps: int, warmup: int, weights: Path | None = None, precision: str = "fp32"
+) -> dict:
+    """TRFP updates/s on a filled buffer, then env steps/s of the full training step."""
+    case = _TrfpCase(env_id, precision, warmup, weights)
+    update_s, step_s = seconds_per(case.updates, updates), seconds_per(case.steps, steps)
+    flops = trfp_update_flops(case.config, case.env.observation_space.shape[0], case.env.action_space.shape[0])
+    return {
+        "updates_per_s": 1.0 / update_s,
+        "env_steps_per_s": 1.0 / step_s,
+        "update_flops": flops,
+        "achieved_gflops": flops / update_s / 1e9,
+    }
+
+
 def bench_sac(env_id: str, updates: int, steps: int, warmup: int) -> dict:
     """The same measurements for Stable-Baselines3 SAC with TRFP's sizes."""
-    from stable_baselines3 import SAC
-
-    env = make_env(env_id, seed=0)
-    hidden = [256, 256, 256]
-    model = SAC(
-        "MlpPolicy",
-        env,
-        batch_size=256,
-        learning_starts=2_000,
-        train_freq=1,
-        gradient_steps=1,
-        policy_kwargs={"net_arch": {"pi": hidden, "qf": hidden}, "activation_fn": torch.nn.Mish},
-        seed=0,
-        device="cpu",
-        verbose=0,
-    )
-    model.learn(total_timesteps=2_000 + warmup)  # fill the buffer, then warm up
-    started = time.perf_counter()
-    model.train(gradient_steps=updates, batch_size=256)
-    update_s = (time.perf_counter() - started) / updates
-    started = time.perf_counter()
-    model.learn(total_timesteps=steps, reset_num_timesteps=False)
-    step_s = (time.perf_counter() - started) / steps
+    case = _SacCase(env_id, warmup)
+    update_s, step_s = seconds_per(case.updates, updates), seconds_per(case.steps, steps)
     return {"updates_per_s": 1.0 / update_s, "env_steps_per_s": 1.0 / step_s}
 
 
