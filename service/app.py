@@ -24,7 +24,7 @@ from service.batching import Batcher
 from service.core import ActingCore
 from service.errors import ServiceError, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
-from service.middleware import AccessGate, BodyLimit, InstanceHeader, Metrics
+from service.middleware import AccessGate, BodyLimit, Metrics
 from service.registry import ModelRegistry
 from service.routes import act, health, models, oip
 from service.schemas import ErrorBody
@@ -147,12 +147,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         responses={422: {"model": ErrorBody}},
     )
     app.state.settings = settings
-    app.add_middleware(InstanceHeader, instance=settings.instance)
     core = lambda: getattr(app.state, "core", None)  # noqa: E731 - set by the lifespan
     app.add_middleware(BodyLimit, limit=lambda: body_limit(settings, core().registry if core() else None))
     key = settings.api_key.get_secret_value() if settings.api_key else None
     app.add_middleware(AccessGate, api_key=key, public_paths=settings.public_paths)  # before any body is read
-    app.add_middleware(Metrics)  # outermost: counts every answer, 401s and 413s included
+    app.add_middleware(Metrics, instance=settings.instance)  # outermost: counts every answer, 401s and 413s too
     install_error_handlers(app)
     for router in (act.router, oip.router, health.router, models.router):  # /act first: the hot route
         app.include_router(router)

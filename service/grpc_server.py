@@ -35,7 +35,7 @@ from service.errors import (
     UnknownModel,
     UnsupportedMediaType,
 )
-from service.middleware import LATENCY, REQUESTS
+from service.middleware import REQUESTS, observe_request
 from service.tensors import MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
 
 log = logging.getLogger("trfp.service")
@@ -262,8 +262,7 @@ def _observed(method: str, handler: Callable[..., Awaitable], instance: str) -> 
             status = grpc.StatusCode.INTERNAL
             await context.abort(status, "internal error (logged by the service)")
         finally:
-            REQUESTS.labels(route, status.name).inc()
-            LATENCY.labels(route).observe(time.perf_counter() - started)
+            observe_request(route, status.name, time.perf_counter() - started)
 
     return rpc
 

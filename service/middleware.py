@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import os
 import time
-import uuid
 from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
@@ -36,23 +37,17 @@ NFE = Histogram(
 )
 
 
-class InstanceHeader:
-    """Adds ``X-Trfp-Instance`` to every response, so replicas behind a balancer are told apart."""
+_CHILDREN: dict[tuple[str, str], tuple] = {}  # (route, status) -> (REQUESTS child, LATENCY child)
 
-    def __init__(self, app, instance: str):
-        self.app, self.header = app, (b"x-trfp-instance", instance.encode())
 
-    async def __call__(self, scope, receive, send):
-        """Pass the request on; add the header to the response start."""
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-
-        async def send_with_header(message):
-            if message["type"] == "http.response.start":
-                message["headers"] = [*message.get("headers", []), self.header]
-            await send(message)
-
-        await self.app(scope, receive, send_with_header)
+def observe_request(route: str, status: str, elapsed_s: float) -> None:
+    """Count and time one answer (HTTP and gRPC alike). ``labels()`` takes a lock and
+    formats its key: done once per (route, status), not per request."""
+    children = _CHILDREN.get((route, status))
+    if children is None:
+        children = _CHILDREN[(route, status)] = (REQUESTS.labels(route, status), LATENCY.labels(route))
+    children[0].inc()
+    children[1].observe(elapsed_s)
 
 
 async def _reject(send, status: int, message: str) -> None:
@@ -124,24 +119,30 @@ class AccessGate:
 class Metrics:
     """Counts requests by route template and status, times them, and writes one JSON
     access-log line per request with its request id (``X-Request-Id``, taken from the
-    request or made here, and sent back)."""
+    request or made here, and sent back); adds ``X-Trfp-Instance`` to every response, so
+    replicas behind a balancer are told apart. Outermost: 401s and 413s are counted too."""
 
-    def __init__(self, app):
-        self.app = app
+    def __init__(self, app, instance: str):
+        self.app, self.instance = app, (b"x-trfp-instance", instance.encode())
+        # Request ids: a random per-process prefix and a counter, 32 hex digits like a
+        # uuid4 but without a urandom call per request.
+        self.id_prefix, self.ids = os.urandom(8).hex(), itertools.count()
 
     async def __call__(self, scope, receive, send):
         """Observe the status and the latency of each HTTP request."""
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         started = time.perf_counter()
-        request_id = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"x-request-id"), None)
-        request_id = request_id or uuid.uuid4().hex
-        status = {"code": 500}
+        request_id = next((v for k, v in scope.get("headers", ()) if k == b"x-request-id"), None)
+        if request_id is None:
+            request_id = f"{self.id_prefix}{next(self.ids):016x}".encode()
+        status = 500
 
         async def observing_send(event):
+            nonlocal status
             if event["type"] == "http.response.start":
-                status["code"] = event["status"]
-                event["headers"] = [*event.get("headers", []), (b"x-request-id", request_id.encode("latin-1"))]
+                status = event["status"]
+                event["headers"] = [*event.get("headers", ()), (b"x-request-id", request_id), self.instance]
             await send(event)
 
         try:
@@ -149,16 +150,15 @@ class Metrics:
         finally:
             elapsed = time.perf_counter() - started
             route = getattr(scope.get("route"), "path", "unmatched")
-            REQUESTS.labels(route, str(status["code"])).inc()
-            LATENCY.labels(route).observe(elapsed)
+            observe_request(route, str(status), elapsed)
             if ACCESS_LOG.isEnabledFor(logging.INFO):
                 client = scope.get("client") or ("", 0)
                 record = {
-                    "request_id": request_id,
+                    "request_id": request_id.decode("latin-1"),
                     "method": scope["method"],
                     "path": scope["path"],
                     "route": route,
-                    "status": status["code"],
+                    "status": status,
                     "latency_ms": round(elapsed * 1e3, 3),
                     "client": client[0],
                 }

@@ -15,6 +15,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 
+from service.schemas import ActResponse
 from tests.conftest import REPO, default_float_mode, post
 
 MODEL = "MultiGoal-v0"
@@ -28,6 +29,10 @@ def test_single_observation(client):
     assert body["model"] == MODEL and body["steps"] == 4 and body["candidates"] == 4 and body["deterministic"]
     assert len(body["action"]) == 2 and isinstance(body["q_value"], float)
     assert "actions" not in body
+    # The reply is written by hand on the hot path: it must be what the schema documents.
+    assert ActResponse.model_validate(body).model_dump(exclude_none=True) == body
+    batch = post(client, observations=[[0.1, -0.2], [0.3, 0.0]]).json()
+    assert ActResponse.model_validate(batch).model_dump(exclude_none=True) == batch and "action" not in batch
 
 
 @pytest.mark.parametrize(

@@ -16,18 +16,25 @@ JSON echo), plus ONNX Runtime's own compute time for the same calls, measured in
 service's p50 (K=1, N=4, one client) over a bare FastAPI echo and a bare ``grpc.aio``
 echo servicer of the same message, and the observations/s of a 256 x 4 batch on
 ``/act/raw`` and gRPC raw contents against the same ``policy.onnx`` call made in process.
+The servers are driven in alternating blocks (``interleaved``), so the machine's drift
+moves them alike. It also calls the ASGI apps in process, without sockets: the service,
+the service with its ONNX Runtime call replaced by that call's answer, and the echo, which
+splits the service's time into the serving layer's own cost and the compute.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
+import logging
 import os
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -197,28 +204,6 @@ def infer_bytes(body: dict) -> bytes:
     return request.SerializeToString()
 
 
-def sequential_grpc(target: str, body: dict, requests: int) -> dict:
-    """Concurrency 1 over one channel: ModelInfer after ModelInfer, bytes in and out (the
-    client's own encoding is the same for every server, so it is left out)."""
-    import grpc
-
-    from protocol import method_path
-
-    payload = infer_bytes(body)
-    latencies = []
-    with grpc.insecure_channel(target) as channel:
-        infer = channel.unary_unary(method_path("ModelInfer"))
-        for _ in range(20):
-            infer(payload, timeout=30)
-        started = time.perf_counter()
-        for _ in range(requests):
-            t = time.perf_counter()
-            infer(payload, timeout=30)
-            latencies.append(time.perf_counter() - t)
-        wall = time.perf_counter() - started
-    return _summary(latencies, wall)
-
-
 def encode(body: dict, raw: bool) -> tuple[str, dict, bytes, dict]:
     """Path, query, body bytes and headers of one request: JSON on ``/act``, or float32
     on ``/act/raw`` (options in the query)."""
@@ -245,6 +230,41 @@ def sequential(url: str, body: dict, requests: int, raw: bool = False) -> dict:
             latencies.append(time.perf_counter() - t)
         wall = time.perf_counter() - started
     return _summary(latencies, wall)
+
+
+def interleaved(senders: dict[str, Callable[[], object]], requests: int, rounds: int = 10) -> dict[str, dict]:
+    """Concurrency 1 against each server in turn: ``rounds`` blocks of ``requests / rounds``
+    requests, alternating, so a machine that speeds up or slows down during the run moves
+    every server's figures alike (this shared VM drifts by ~30% over minutes)."""
+    for send in senders.values():
+        for _ in range(20):  # warm up
+            send()
+    latencies: dict[str, list[float]] = {name: [] for name in senders}
+    walls = dict.fromkeys(senders, 0.0)
+    for _ in range(rounds):
+        for name, send in senders.items():
+            block = time.perf_counter()
+            for _ in range(max(1, requests // rounds)):
+                started = time.perf_counter()
+                send()
+                latencies[name].append(time.perf_counter() - started)
+            walls[name] += time.perf_counter() - block
+    return {name: _summary(latencies[name], walls[name]) for name in senders}
+
+
+def http_sender(client, body: dict, raw: bool = False) -> Callable[[], object]:
+    """One ``/act`` (or ``/act/raw``) request over a keep-alive ``httpx.Client``."""
+    path, params, payload, headers = encode(body, raw)
+    return lambda: client.post(path, content=payload, headers=headers, params=params).raise_for_status()
+
+
+def grpc_sender(channel, body: dict) -> Callable[[], object]:
+    """One ModelInfer over a channel, from pre-serialized bytes (the client's own encoding
+    is the same for every server, so it is left out)."""
+    from protocol import method_path
+
+    infer, payload = channel.unary_unary(method_path("ModelInfer")), infer_bytes(body)
+    return lambda: infer(payload, timeout=30)
 
 
 async def _concurrent(url: str, body: dict, clients: int, seconds: float, raw: bool) -> dict:
@@ -306,6 +326,69 @@ def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) 
     return (time.perf_counter() - started) / repeats * 1e3
 
 
+def app_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
+    """The ASGI apps called in process (no sockets, no uvicorn): p50 microseconds per /act
+    of the service, of the service with its ONNX Runtime call replaced by that call's
+    answer, and of the echo, interleaved over 5 rounds. The second minus the third is the
+    serving layer's own cost (middleware, routing, checks, metrics, JSON) over a bare app."""
+    from service.app import create_app, load_settings
+
+    quiet = logging.StreamHandler(sys.stderr)  # the service logs to stdout; --json owns it here
+    quiet.setLevel(logging.WARNING)
+    logging.getLogger("trfp").addHandler(quiet)
+
+    raw = json.dumps(body).encode()
+    headers = [(b"host", b"bench"), (b"content-type", b"application/json"), (b"content-length", str(len(raw)).encode())]
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": "/act", "raw_path": b"/act", "query_string": b"", "root_path": "", "headers": headers,
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 2)}  # fmt: skip
+
+    async def call(app) -> None:
+        statuses = []
+
+        async def receive():
+            return {"type": "http.request", "body": raw, "more_body": False}
+
+        async def send(message):
+            if message["type"] == "http.response.start":
+                statuses.append(message["status"])
+
+        await app(dict(scope), receive, send)
+        if statuses != [200]:
+            raise RuntimeError(f"in-process /act answered {statuses}")
+
+    async def p50(app) -> float:
+        for _ in range(max(50, requests // 10)):
+            await call(app)
+        times = []
+        for _ in range(requests):
+            started = time.perf_counter()
+            await call(app)
+            times.append(time.perf_counter() - started)
+        return float(np.percentile(times, 50) * 1e6)
+
+    async def run() -> dict:
+        service = create_app(
+            load_settings().model_copy(
+                update={"model_dir": model_dir, "access_log": False, "api_key": None, "grpc_port": None}
+            )
+        )
+        async with service.router.lifespan_context(service):
+            policy = service.state.core.registry.models[model]
+            obs = np.asarray([body["observation"]], np.float32)
+            answer, computing = policy.act(obs, body["steps"], body["candidates"]), policy.act_with_noise
+            figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": []}
+            for _ in range(5):
+                figures["service"].append(await p50(service))
+                policy.act_with_noise = lambda *_args, **_kw: answer
+                figures["service_no_compute"].append(await p50(service))
+                policy.act_with_noise = computing
+                figures["echo"].append(await p50(echo_app))
+        return {name: float(np.median(values)) for name, values in figures.items()}
+
+    return asyncio.run(run())
+
+
 # The serving-overhead goals: (name, figure, bound, direction).
 OVERHEAD_GOALS = (
     ("HTTP /act K=1 N=4 p50 / bare FastAPI echo p50", "http_p50_ratio", 1.25, "<="),
@@ -320,23 +403,35 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
     """The serving overhead against the compute, all from this one run: the service's p50
     over a bare echo on each transport (K=1 N=4, one client), and its observations/s on a
     256 x 4 batch against the same ``policy.onnx`` call made in process."""
+    import grpc
+    import httpx
+
     rng = np.random.default_rng(0)
     one = {"model": model, "observation": rng.standard_normal(card.obs_dim).round(4).tolist(), "steps": 1}
     one["candidates"] = 4
     batch = one | {"observations": rng.standard_normal((256, card.obs_dim)).round(4).tolist()}
     del batch["observation"]
     out: dict = {"model": model, "requests": requests}
-    with Server("service.app:app", env, grpc=True) as service, Server("tools.serve_bench:echo_app", env) as echo:
-        with GrpcEcho(card.act_dim) as grpc_echo:
-            out["http"] = sequential(service.url, one, requests)
-            out["http_echo"] = sequential(echo.url, one, requests)
-            out["grpc"] = sequential_grpc(service.target, one, requests)
-            out["grpc_echo"] = sequential_grpc(grpc_echo.target, one, requests)
-            batch_requests = max(20, requests // 10)
-            out["raw_batch"] = sequential(service.url, batch, batch_requests, raw=True)
-            out["grpc_batch"] = sequential_grpc(service.target, batch, batch_requests)
+    with contextlib.ExitStack() as stack:
+        service = stack.enter_context(Server("service.app:app", env, grpc=True))
+        echo = stack.enter_context(Server("tools.serve_bench:echo_app", env))
+        grpc_echo = stack.enter_context(GrpcEcho(card.act_dim))
+        to_service = stack.enter_context(httpx.Client(base_url=service.url, timeout=30))
+        to_echo = stack.enter_context(httpx.Client(base_url=echo.url, timeout=30))
+        channel = stack.enter_context(grpc.insecure_channel(service.target))
+        echo_channel = stack.enter_context(grpc.insecure_channel(grpc_echo.target))
+        senders = {
+            "http": http_sender(to_service, one),
+            "http_echo": http_sender(to_echo, one),
+            "grpc": grpc_sender(channel, one),
+            "grpc_echo": grpc_sender(echo_channel, one),
+        }
+        out.update(interleaved(senders, requests))
+        batched = {"raw_batch": http_sender(to_service, batch, raw=True), "grpc_batch": grpc_sender(channel, batch)}
+        out.update(interleaved(batched, max(20, requests // 10), rounds=5))
     out["in_process_ms"] = ort_compute_ms(model_dir, model, batch, repeats=max(50, requests // 4))
     out["in_process_k1_ms"] = ort_compute_ms(model_dir, model, one, repeats=requests)
+    out["app_path_us"] = app_path_us(model_dir, model, one, requests)
     in_process_obs_s = 256 / (out["in_process_ms"] / 1e3)
     out["http_p50_ratio"] = out["http"]["p50_ms"] / out["http_echo"]["p50_ms"]
     out["grpc_p50_ratio"] = out["grpc"]["p50_ms"] / out["grpc_echo"]["p50_ms"]
@@ -354,6 +449,12 @@ def print_overhead(out: dict) -> None:
                        ("grpc_echo", "grpc.aio echo")):  # fmt: skip
         print(f"  K=1 N=4  {label:18} p50 {out[key]['p50_ms']:.3f} ms  p99 {out[key]['p99_ms']:.3f} ms")
     print(f"  K=1 N=4  in-process policy.onnx {out['in_process_k1_ms']:.3f} ms per call")
+    app = out["app_path_us"]
+    print(
+        f"  K=1 N=4  ASGI apps in process (p50): service {app['service']:.0f} us, service with its ONNX call "
+        f"replaced by the answer {app['service_no_compute']:.0f} us, echo {app['echo']:.0f} us "
+        f"(serving layer over the echo: {app['service_no_compute'] - app['echo']:.0f} us)"
+    )
     for key, label in (("raw_batch", "/act/raw"), ("grpc_batch", "gRPC raw")):
         print(f"  256x4    {label:18} {out[key]['requests_per_s'] * 256:9.0f} obs/s  p50 {out[key]['p50_ms']:.2f} ms")
     print(f"  256x4    {'in-process':18} {out['in_process_obs_per_s']:9.0f} obs/s  ({out['in_process_ms']:.2f} ms)")

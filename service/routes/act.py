@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from fastapi import APIRouter, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
@@ -62,18 +64,20 @@ async def act(request: Request) -> Response:
         field=field,
     )
     result = done.result
-    common = dict(
-        model=done.model, steps=done.steps, candidates=done.candidates, deterministic=done.deterministic, nfe=result.nfe
-    )
+    # ActResponse's fields, written by the json module: no model built per request (the
+    # schema above documents the reply; tests check the two agree).
+    reply = {
+        "model": done.model,
+        "steps": done.steps,
+        "candidates": done.candidates,
+        "deterministic": done.deterministic,
+        "nfe": result.nfe,
+    }
     if single:
-        reply = ActResponse.model_construct(
-            **common, action=result.actions[0].tolist(), q_value=float(result.q_values[0])
-        )
+        reply["action"], reply["q_value"] = result.actions[0].tolist(), float(result.q_values[0])
     else:
-        reply = ActResponse.model_construct(
-            **common, actions=result.actions.tolist(), q_values=result.q_values.tolist()
-        )
-    return Response(reply.model_dump_json(exclude_none=True), media_type="application/json")
+        reply["actions"], reply["q_values"] = result.actions.tolist(), result.q_values.tolist()
+    return Response(json.dumps(reply, separators=(",", ":")), media_type="application/json")
 
 
 @router.post(
