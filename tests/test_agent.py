@@ -129,3 +129,19 @@ def test_acting_at_batch_one_runs_on_one_thread_and_restores_the_count(monkeypat
         assert seen == [1] and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_adam_is_fused_and_stays_fused_after_loading_an_older_checkpoint():
+    agent = _agent(prefix_network="separate")
+    optimizers = (agent.actor_opt, agent.critic_opt, agent.alpha_opt, agent.ode_opt)
+    assert all(group["fused"] for opt in optimizers for group in opt.param_groups)
+    agent.update(_fixed_batch())
+    state = agent.state_dict()
+    for name in ("actor_opt", "critic_opt", "alpha_opt", "ode_opt"):  # as saved before fused Adam
+        for group in state[name]["param_groups"]:
+            group["fused"] = None
+    again = _agent(prefix_network="separate")
+    again.load_state_dict(state)
+    reloaded = (again.actor_opt, again.critic_opt, again.alpha_opt, again.ode_opt)
+    assert all(group["fused"] for opt in reloaded for group in opt.param_groups)
+    again.update(_fixed_batch())  # the loaded Adam state steps under the fused kernel

@@ -31,6 +31,24 @@ from training.precision import Bf16Copy
 SMALL_ROWS = 64
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with PyTorch's fused kernel (one pass over all parameters): on CPU, where the
+    default is a per-parameter loop of ~15 ops each, it cut a Hopper-v5 update from 24.5
+    to 22.1 ms (docs/throughput.md). Same update rule, same state, other rounding."""
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None)
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """``load_state_dict``, keeping this optimizer's kernel choice: torch takes every group
+    setting from the saved state, so a checkpoint from before fused Adam would unfuse it."""
+    kernels = [(group.get("fused"), group.get("foreach")) for group in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, (fused, foreach) in zip(optimizer.param_groups, kernels):
+        group["fused"], group["foreach"] = fused, foreach
+
+
 class Compute(NamedTuple):
     """The networks an update runs: the fp32 modules, or their bf16 working copies."""
 
@@ -101,13 +119,13 @@ class TRFPAgent:
 
         self._online_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.actor_opt = adam(self.actor.parameters(), config.actor_lr)
         # A separate v_ode has its own Adam state, so L_fm is scaled on its own.
         self.ode_opt = None
         if self.ode_actor is not None:
-            self.ode_opt = torch.optim.Adam(self.ode_actor.parameters(), lr=config.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+            self.ode_opt = adam(self.ode_actor.parameters(), config.actor_lr)
+        self.critic_opt = adam(self.critic.parameters(), config.critic_lr)
+        self.alpha_opt = adam([self.log_alpha], config.alpha_lr)
 
         # What the update's forward and backward passes run on: the fp32 modules, or bf16
         # working copies of them (training.precision); acting, evaluation, diagnostics and
@@ -304,12 +322,12 @@ class TRFPAgent:
         self.critic_target.load_state_dict(state["critic_target"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        load_optimizer(self.actor_opt, state["actor_opt"])
+        load_optimizer(self.critic_opt, state["critic_opt"])
+        load_optimizer(self.alpha_opt, state["alpha_opt"])
         if self.ode_actor is not None:
             self.ode_actor.load_state_dict(state["ode_actor"])
-            self.ode_opt.load_state_dict(state["ode_opt"])
+            load_optimizer(self.ode_opt, state["ode_opt"])
         self.refresh_compute()
 
     def refresh_compute(self) -> None:
