@@ -104,6 +104,9 @@ class EvalResult(_Strict):
     episodes: int
     return_mean: float
     return_std: float
+    # Share of the episodes that reach the env's time limit (Walker2d-v5: 1000 steps
+    # without falling); None where the env has no time limit or the run predates it.
+    full_length: float | None = Field(None, ge=0, le=1)
 
 
 class TrainingInfo(_Strict):

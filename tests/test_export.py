@@ -81,6 +81,7 @@ def test_card_records_the_run(tiny_run, tiny_model):
     assert card.sampler.steps == config.flow_steps and card.sampler.tail == config.tail_steps
     assert card.training.env_steps == 400 and card.training.seed == 0 and card.training.finished
     assert card.eval["standard"].steps == 4 and card.eval["one_step"].steps == 1
+    assert all(0 <= card.eval[p].full_length <= 1 for p in ("standard", "one_step"))
     assert card.action.low == [-1.0, -1.0] and card.action.high == [1.0, 1.0]
 
 

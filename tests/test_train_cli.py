@@ -26,6 +26,8 @@ def test_tiny_run_writes_a_complete_run_folder(tiny_run):
     rows = read_metrics(tiny_run)
     assert [int(r["step"]) for r in rows] == [200, 400]
     assert float(rows[-1]["losses/critic"]) > 0 and rows[-1]["eval/standard_return_mean"]
+    # MultiGoal-v0 has a time limit: each protocol logs the share of episodes reaching it.
+    assert all(0 <= float(rows[-1][f"eval/{p}_full_length"]) <= 1 for p in ("standard", "one_step"))
     state = load_checkpoint(tiny_run)
     assert state.finished and state.step == 400 and state.buffer["size"] == 400
     assert TrainConfig.from_dict(json.loads((tiny_run / "config.json").read_text())).hidden_sizes == (32, 32)
@@ -179,12 +181,13 @@ def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
 
     rows = read_metrics(tiny_run)
     finals = []
-    for seed, shift in ((0, 0.0), (1, 10.0)):
+    for seed, shift, share in ((0, 0.0, "0.5"), (1, 10.0, "1.0")):
         run = tmp_path / f"run-s{seed}"
         run.mkdir()
         config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
         (run / "config.json").write_text(json.dumps(config))
         shifted = [r | {"eval/standard_return_mean": str(float(r["eval/standard_return_mean"]) + shift)} for r in rows]
+        shifted[-1]["eval/standard_full_length"] = share
         with open(run / "metrics.csv", "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
             writer.writeheader()
@@ -192,7 +195,8 @@ def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
         finals.append(float(shifted[-1]["eval/standard_return_mean"]))
     proc = run_module("training.plot", str(tmp_path / "run-s0"), str(tmp_path / "run-s1"), "--table", check=True)
     row = next(line for line in proc.stdout.splitlines() if "TRFP" in line)
-    assert f"| 2 | {int(rows[-1]['step']):,} | {np.mean(finals):.1f} +- {np.std(finals):.1f} |" in row
+    mean_std = f"{np.mean(finals):.1f} +- {np.std(finals):.1f}"
+    assert f"| 2 | {int(rows[-1]['step']):,} | {mean_std} (75% of episodes reach the time limit) |" in row
     assert run_module("training.plot", str(tiny_run)).returncode == 2  # neither --out nor --table
 
 

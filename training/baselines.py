@@ -191,6 +191,7 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
                     seed=args.seed + EVAL_SEED_OFFSET,
                 )
                 returns = np.array([e.ret for e in episodes])
+                time_limit = eval_env.spec.max_episode_steps if eval_env.spec else None
                 row = {
                     "step": step,
                     "perf/wall_time_s": round(now - started, 1),
@@ -198,6 +199,8 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
                     "eval/return_mean": float(returns.mean()),
                     "eval/return_std": float(returns.std()),
                 }
+                if time_limit:
+                    row["eval/full_length"] = float(np.mean([e.length >= time_limit for e in episodes]))
                 metrics.write(row)
                 last["result"] = row
                 print(f"step {step}: return {row['eval/return_mean']:.1f} +- {row['eval/return_std']:.1f}", flush=True)

@@ -90,6 +90,10 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
             column = f"eval/{protocol}_return_mean"
             column = column if column in rows[0] else "eval/return_mean"
             curve[protocol] = np.array([float(r[column]) for r in rows])
+            # Share of episodes reaching the time limit, where the run logged it.
+            share = column.replace("return_mean", "full_length")
+            if all(r.get(share) for r in rows):
+                curve[f"{protocol}_full_length"] = np.array([float(r[share]) for r in rows])
         groups[_label(folder)].append(curve)
     return groups
 
@@ -135,6 +139,10 @@ def summary_table(runs: list[Path]) -> str:
         protocols = PROTOCOLS[:1] if curves[0]["baseline"] else PROTOCOLS
         finals = {p: np.array([c[p][n - 1] for c in curves]) for p in protocols}
         cells = [f"{finals[p].mean():.1f} +- {finals[p].std():.1f}" if p in finals else "-" for p in PROTOCOLS]
+        for i, p in enumerate(PROTOCOLS):
+            if p in finals and all(f"{p}_full_length" in c for c in curves):
+                share = np.mean([c[f"{p}_full_length"][n - 1] for c in curves])
+                cells[i] += f" ({100 * share:.0f}% of episodes reach the time limit)"
         per_seed = ", ".join(" / ".join(f"{finals[p][i]:.1f}" for p in protocols) for i in range(len(curves)))
         lines.append(
             f"| {label} | {len(curves)} | {int(curves[0]['step'][n - 1]):,} | {' | '.join(cells)} | {per_seed} |"

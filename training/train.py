@@ -44,8 +44,10 @@ from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 
 
 def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
-    """Both protocols on the same episode seeds; returns per-protocol statistics."""
+    """Both protocols on the same episode seeds; returns per-protocol statistics (with the
+    share of episodes that reach the env's time limit, where it has one)."""
     results = {}
+    time_limit = env.spec.max_episode_steps if env.spec else None
     for protocol in PROTOCOLS:
         n_steps = protocol_steps(config.flow_steps, protocol)
         episodes = run_episodes(
@@ -61,6 +63,7 @@ def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
             "episodes": len(episodes),
             "return_mean": float(returns.mean()),
             "return_std": float(returns.std()),
+            "full_length": float(np.mean([e.length >= time_limit for e in episodes])) if time_limit else None,
         }
     return results
 
@@ -216,6 +219,8 @@ class TrainingRun:
         for protocol, result in self.last_eval.items():
             row[f"eval/{protocol}_return_mean"] = result["return_mean"]
             row[f"eval/{protocol}_return_std"] = result["return_std"]
+            if result["full_length"] is not None:
+                row[f"eval/{protocol}_full_length"] = result["full_length"]
         row.update({k: float(v) for k, v in self.latest.items()})
         if self.buffer.size >= self.config.batch_size:
             # On a forked RNG: the diagnostics leave the training's random stream alone.
