@@ -114,3 +114,21 @@ def test_a_bad_sweep_file_is_refused_before_anything_starts(tmp_path, edit, word
     assert len(proc.stderr.strip().splitlines()) == 1 and not storage.exists()
     bad_set = run_module("training.sweep", str(tmp_path / "bad.toml"), "--set", "stepz=3")
     assert bad_set.returncode == 2
+
+
+def test_a_failed_write_leaves_the_old_file_whole(tmp_path, monkeypatch):
+    import os
+
+    from training.files import atomic_write_text
+
+    path = tmp_path / "trial.json"
+    atomic_write_text(path, '{"status": "running"}')
+
+    def disk_full(_fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", disk_full)
+    with pytest.raises(OSError):
+        atomic_write_text(path, '{"status": "finished"}')
+    assert json.loads(path.read_text()) == {"status": "running"}
+    assert [p.name for p in tmp_path.iterdir()] == ["trial.json"]  # no temporary left behind

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from envs import UsageError, make_env, run_episodes
-from training.checkpoint import atomic_write_bytes
 from training.config import check_flags
+from training.files import atomic_write_bytes
 from training.metrics import MetricsCSV, read_metrics, truncate_metrics
 from training.numerics import flush_subnormals
 from training.protocols import EVAL_SEED_OFFSET

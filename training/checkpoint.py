@@ -14,18 +14,9 @@ from pathlib import Path
 import torch
 
 from training.config import CONFIG_FILE, TrainConfig
+from training.files import atomic_write_bytes
 
 CHECKPOINT_FILE = "checkpoint.pt"
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, then rename over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def save_config(run_dir: Path, config: TrainConfig) -> None:

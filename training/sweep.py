@@ -43,6 +43,7 @@ import tomllib
 
 from envs import UsageError
 from training.config import TrainConfig, check_flags
+from training.files import atomic_write_text
 from training.metrics import read_metrics
 
 TRIAL_FILE = "trial.json"  # a trial's identity and status, in its folder
@@ -209,7 +210,7 @@ def run_trial(trial: Trial, repo: str) -> dict:
     folder = Path(trial.folder)
     folder.mkdir(parents=True, exist_ok=True)
     record = dataclasses.asdict(trial)
-    (folder / TRIAL_FILE).write_text(json.dumps(record | {"status": "running"}, indent=2))
+    atomic_write_text(folder / TRIAL_FILE, json.dumps(record | {"status": "running"}, indent=2))
     env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": repo}
     with open(folder / LOG_FILE, "ab") as log:
         proc = subprocess.run(
@@ -222,7 +223,8 @@ def run_trial(trial: Trial, repo: str) -> dict:
         )
     tail = (folder / LOG_FILE).read_text(errors="replace").splitlines()[-5:]
     status = "finished" if proc.returncode == 0 else "failed"
-    (folder / TRIAL_FILE).write_text(json.dumps(record | {"status": status, "returncode": proc.returncode}, indent=2))
+    done = record | {"status": status, "returncode": proc.returncode}
+    atomic_write_text(folder / TRIAL_FILE, json.dumps(done, indent=2))
     return {"name": trial.name, "status": status, "returncode": proc.returncode, "tail": tail}
 
 
@@ -259,8 +261,9 @@ def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float) -> li
     import ray
 
     storage.mkdir(parents=True, exist_ok=True)
-    (storage / SWEEP_FILE.format(name=sweep.name)).write_text(
-        json.dumps({"name": sweep.name, "trials": [dataclasses.asdict(t) for t in sweep.trials]}, indent=2)
+    atomic_write_text(
+        storage / SWEEP_FILE.format(name=sweep.name),
+        json.dumps({"name": sweep.name, "trials": [dataclasses.asdict(t) for t in sweep.trials]}, indent=2),
     )
     todo = [t for t in sweep.trials if trial_status(Path(t.folder)) != "finished"]
     print(
