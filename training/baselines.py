@@ -33,7 +33,7 @@ import torch
 
 from envs import UsageError, make_env, run_episodes
 from training.config import check_flags
-from training.files import atomic_write_bytes
+from training.files import atomic_write_bytes, atomic_write_text
 from training.metrics import MetricsCSV, read_metrics, truncate_metrics
 from training.numerics import flush_subnormals
 from training.protocols import EVAL_SEED_OFFSET
@@ -106,9 +106,60 @@ def _check_resumable(out: Path, config: dict) -> None:
             raise UsageError(f"{flag} {config[field]} differs from the run's {saved[field]} in {out}/config.json")
 
 
+def new_sac(args: argparse.Namespace, config: dict, env):
+    """SB3 SAC with TRFP's sizes and the settings of the module docstring."""
+    from stable_baselines3 import SAC
+
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=3e-4,
+        buffer_size=config["buffer_size"],
+        learning_starts=args.learning_starts,
+        batch_size=args.batch_size,
+        tau=0.005,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
+        ent_coef="auto",
+        policy_kwargs={
+            "net_arch": {"pi": config["hidden_sizes"], "qf": config["hidden_sizes"]},
+            "activation_fn": torch.nn.Mish,
+        },
+        seed=args.seed,
+        device=args.device,
+        verbose=0,
+    )
+
+
+def resume_sac(args: argparse.Namespace, checkpoint: Path, env) -> tuple[object, int, float]:
+    """The model, replay buffer and RNG states of ``checkpoint``, on a fresh episode seeded
+    by the step it resumes at; the run folder trimmed to that step. Returns the model, the
+    step and the wall time so far."""
+    from stable_baselines3 import SAC
+
+    state = json.loads((checkpoint / STATE_FILE).read_text())
+    done, wall_before = int(state["step"]), float(state["wall_time_s"])
+    if done >= args.steps:
+        raise UsageError(f"{args.out} has reached step {done}, at or past --steps {args.steps}")
+    model = SAC.load(checkpoint / "model.zip", env=env, device=args.device)
+    model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
+    rng = pickle.loads((checkpoint / "rng.pkl").read_bytes())
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    torch.set_rng_state(rng["torch"])
+    model._last_obs = None  # start a fresh episode (the env is new) ...
+    model.env.seed(args.seed + done)  # ... seeded by the step it resumes at
+    truncate_metrics(args.out, done)
+    (args.out / "sac.zip").unlink(missing_ok=True)  # a finished run being extended
+    saved = json.loads((args.out / "config.json").read_text())
+    atomic_write_text(args.out / "config.json", json.dumps({**saved, "steps": args.steps}, indent=2) + "\n")
+    print(f"resuming {args.out} from step {done}", file=sys.stderr)
+    return model, done, wall_before
+
+
 def train_sac(args: argparse.Namespace, command: str) -> dict:
     """Train SB3 SAC and evaluate (and checkpoint) it every ``args.eval_every`` steps."""
-    from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
     config = _sac_config(args, command)
@@ -131,48 +182,10 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     if checkpoint is None:
-        atomic_write_bytes(args.out / "config.json", (json.dumps(config, indent=2) + "\n").encode())
-        model = SAC(
-            "MlpPolicy",
-            env,
-            learning_rate=3e-4,
-            buffer_size=config["buffer_size"],
-            learning_starts=args.learning_starts,
-            batch_size=args.batch_size,
-            tau=0.005,
-            gamma=0.99,
-            train_freq=1,
-            gradient_steps=1,
-            ent_coef="auto",
-            policy_kwargs={
-                "net_arch": {"pi": config["hidden_sizes"], "qf": config["hidden_sizes"]},
-                "activation_fn": torch.nn.Mish,
-            },
-            seed=args.seed,
-            device=args.device,
-            verbose=0,
-        )
-        done, wall_before = 0, 0.0
+        atomic_write_text(args.out / "config.json", json.dumps(config, indent=2) + "\n")
+        model, done, wall_before = new_sac(args, config, env), 0, 0.0
     else:
-        state = json.loads((checkpoint / STATE_FILE).read_text())
-        done, wall_before = int(state["step"]), float(state["wall_time_s"])
-        if done >= args.steps:
-            raise UsageError(f"{args.out} has reached step {done}, at or past --steps {args.steps}")
-        model = SAC.load(checkpoint / "model.zip", env=env, device=args.device)
-        model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
-        rng = pickle.loads((checkpoint / "rng.pkl").read_bytes())
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
-        torch.set_rng_state(rng["torch"])
-        model._last_obs = None  # start a fresh episode (the env is new) ...
-        model.env.seed(args.seed + done)  # ... seeded by the step it resumes at
-        truncate_metrics(args.out, done)
-        (args.out / "sac.zip").unlink(missing_ok=True)  # a finished run being extended
-        saved = json.loads((args.out / "config.json").read_text())
-        atomic_write_bytes(
-            args.out / "config.json", (json.dumps({**saved, "steps": args.steps}, indent=2) + "\n").encode()
-        )
-        print(f"resuming {args.out} from step {done}", file=sys.stderr)
+        model, done, wall_before = resume_sac(args, checkpoint, env)
     metrics = MetricsCSV(args.out)
     started = time.perf_counter() - wall_before
     last = {"result": {}, "window": (done, time.perf_counter()), "saved": done}
