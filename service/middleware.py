@@ -134,7 +134,7 @@ class Metrics:
             return await self.app(scope, receive, send)
         started = time.perf_counter()
         request_id = next((v for k, v in scope.get("headers", ()) if k == b"x-request-id"), None)
-        if request_id is None:
+        if not request_id:  # absent or empty: made here
             request_id = f"{self.id_prefix}{next(self.ids):016x}".encode()
         status = 500
 

@@ -218,18 +218,8 @@ def sequential(url: str, body: dict, requests: int, raw: bool = False) -> dict:
     """Concurrency 1: one keep-alive connection, one request after another."""
     import httpx
 
-    path, params, payload, headers = encode(body, raw)
-    latencies = []
-    with httpx.Client(base_url=url, timeout=30, params=params) as client:
-        for _ in range(20):  # warm up
-            client.post(path, content=payload, headers=headers).raise_for_status()
-        started = time.perf_counter()
-        for _ in range(requests):
-            t = time.perf_counter()
-            client.post(path, content=payload, headers=headers).raise_for_status()
-            latencies.append(time.perf_counter() - t)
-        wall = time.perf_counter() - started
-    return _summary(latencies, wall)
+    with httpx.Client(base_url=url, timeout=30) as client:
+        return interleaved({"only": http_sender(client, body, raw)}, requests, rounds=1)["only"]
 
 
 def interleaved(senders: dict[str, Callable[[], object]], requests: int, rounds: int = 10) -> dict[str, dict]:
