@@ -63,14 +63,27 @@ def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir)
 
     for label, *_ in OVERHEAD_GOALS:
         assert label in proc.stdout, proc.stdout
-    for line in ("HTTP /act", "FastAPI echo", "gRPC ModelInfer", "grpc.aio echo", "in-process", "ASGI apps in process"):
+    for line in (
+        "HTTP /act",
+        "FastAPI echo",
+        "gRPC ModelInfer",
+        "grpc.aio echo",
+        "in-process",
+        "ASGI apps in process",
+        "inside the service's requests",
+    ):
         assert line in proc.stdout
-    proc = run_module("tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20", "--json")
+    proc = run_module(
+        "tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20", "--json", "--pin"
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "servers on CPU" in proc.stderr or "not pinned" in proc.stderr, proc.stderr
     figures = json.loads(proc.stdout)
     assert figures["grpc"]["requests"] == figures["grpc_echo"]["requests"] == 20
     assert figures["grpc_batch_ratio"] > 0 and figures["raw_batch_ratio"] > 0
     app = figures["app_path_us"]
     assert 0 < app["echo"] and 0 < app["service_no_compute"] < app["service"] * 2, app
+    assert 0 < app["compute"] < app["service"], app  # the ONNX call is timed inside the request
 
 
 def test_throughput_bench_and_update_profile_print_their_figures():

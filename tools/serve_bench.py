@@ -2,6 +2,7 @@
 
     python -m tools.serve_bench [--model NAME] [--requests 400] [--seconds 5] [--json]
     python -m tools.serve_bench --overhead [--requests 2000]    the serving-overhead goals
+    python -m tools.serve_bench --overhead --pin                 servers on a CPU of their own
 
 Starts, on 127.0.0.1, the real service (``uvicorn service.app:app``) and a bare FastAPI
 app whose one endpoint only parses and echoes a payload of the same shape
@@ -132,6 +133,29 @@ async def _grpc_echo(port: int, act_dim: int) -> None:
 # ---- running servers and clients
 
 
+# --pin: the CPUs of the server processes (the client keeps the others), or None.
+SERVER_CPUS: set[int] | None = None
+
+
+def _popen(cmd: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+    """A helper server process, quiet, on ``SERVER_CPUS`` when pinned."""
+    cpus = SERVER_CPUS
+    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=pin)
+
+
+def pin_servers() -> str:
+    """Servers on the last CPU, this client on the others (as if on another machine: on
+    one core, client and server evict each other's caches). Returns what was done."""
+    global SERVER_CPUS
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cpus) < 2:
+        return "--pin needs 2 CPUs or more and Linux: not pinned"
+    SERVER_CPUS = {cpus[-1]}
+    os.sched_setaffinity(0, set(cpus[:-1]))
+    return f"servers on CPU {cpus[-1]}, client on CPU {','.join(map(str, cpus[:-1]))}"
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -151,7 +175,7 @@ class Server:
             self.target, env = f"127.0.0.1:{grpc_port}", env | {"TRFP_GRPC_PORT": str(grpc_port)}
         cmd = [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(self.port), "--no-access-log"]
         cmd += ["--log-level", "warning"]
-        self.proc = subprocess.Popen(cmd, env=os.environ | env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.proc = _popen(cmd, os.environ | env)
 
     def __enter__(self) -> Server:
         import httpx
@@ -178,7 +202,7 @@ class GrpcEcho:
         self.target = f"127.0.0.1:{_free_port()}"
         cmd = [sys.executable, "-m", "tools.serve_bench", "--grpc-echo", self.target.split(":")[1]]
         cmd += ["--echo-act-dim", str(act_dim)]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.proc = _popen(cmd)
 
     def __enter__(self) -> GrpcEcho:
         import grpc
@@ -319,8 +343,11 @@ def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) 
 def app_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
     """The ASGI apps called in process (no sockets, no uvicorn): p50 microseconds per /act
     of the service, of the service with its ONNX Runtime call replaced by that call's
-    answer, and of the echo, interleaved over 5 rounds. The second minus the third is the
-    serving layer's own cost (middleware, routing, checks, metrics, JSON) over a bare app."""
+    answer, and of the echo, interleaved over 5 rounds; ``compute`` is the p50 of the ONNX
+    Runtime call itself inside the service's requests. The second minus the third is the
+    serving layer's own cost (middleware, routing, checks, metrics, JSON) over a bare app;
+    the first minus ``compute`` is the same layer with the compute between its requests
+    (each evicts the other from the caches)."""
     from service.app import create_app, load_settings
 
     quiet = logging.StreamHandler(sys.stderr)  # the service logs to stdout; --json owns it here
@@ -367,9 +394,20 @@ def app_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
             policy = service.state.core.registry.models[model]
             obs = np.asarray([body["observation"]], np.float32)
             answer, computing = policy.act(obs, body["steps"], body["candidates"]), policy.act_with_noise
-            figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": []}
+            calls: list[float] = []
+
+            def timed(*args, **kwargs):
+                started = time.perf_counter()
+                result = computing(*args, **kwargs)
+                calls.append(time.perf_counter() - started)
+                return result
+
+            figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": [], "compute": []}
             for _ in range(5):
+                calls.clear()
+                policy.act_with_noise = timed
                 figures["service"].append(await p50(service))
+                figures["compute"].append(float(np.percentile(calls, 50) * 1e6))
                 policy.act_with_noise = lambda *_args, **_kw: answer
                 figures["service_no_compute"].append(await p50(service))
                 policy.act_with_noise = computing
@@ -445,6 +483,10 @@ def print_overhead(out: dict) -> None:
         f"replaced by the answer {app['service_no_compute']:.0f} us, echo {app['echo']:.0f} us "
         f"(serving layer over the echo: {app['service_no_compute'] - app['echo']:.0f} us)"
     )
+    print(
+        f"  K=1 N=4  inside the service's requests: ONNX call {app['compute']:.0f} us, the rest "
+        f"{app['service'] - app['compute']:.0f} us (alone: {app['service_no_compute']:.0f} us)"
+    )
     for key, label in (("raw_batch", "/act/raw"), ("grpc_batch", "gRPC raw")):
         print(f"  256x4    {label:18} {out[key]['requests_per_s'] * 256:9.0f} obs/s  p50 {out[key]['p50_ms']:.2f} ms")
     print(f"  256x4    {'in-process':18} {out['in_process_obs_per_s']:9.0f} obs/s  ({out['in_process_ms']:.2f} ms)")
@@ -468,6 +510,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--overhead", action="store_true", help="only the serving-overhead goals (HTTP and gRPC against echoes)"
     )
+    p.add_argument("--pin", action="store_true", help="servers on the last CPU, the client on the others")
     p.add_argument("--json", action="store_true")
     p.add_argument("--grpc-echo", type=int, default=None, metavar="PORT", help=argparse.SUPPRESS)
     p.add_argument("--echo-act-dim", type=int, default=6, help=argparse.SUPPRESS)
@@ -477,6 +520,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     from model_format import read_card
+
+    if args.pin:
+        print(pin_servers(), file=sys.stderr)
 
     cards = {d.name: read_card(d) for d in sorted(args.model_dir.iterdir()) if (d / "model.json").exists()}
     model = args.model or ("Walker2d-v5" if "Walker2d-v5" in cards else max(cards, key=lambda n: cards[n].obs_dim))
