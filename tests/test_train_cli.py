@@ -200,6 +200,24 @@ def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
     assert run_module("training.plot", str(tiny_run)).returncode == 2  # neither --out nor --table
 
 
+def test_plot_diagnostics_tabulates_every_evaluation_from_the_log(tiny_run):
+    from training.plot import DIAGNOSTICS, diagnostics_table
+
+    rows = read_metrics(tiny_run)
+    proc = run_module("training.plot", str(tiny_run), "--diagnostics", check=True)
+    lines = [line for line in proc.stdout.splitlines() if "TRFP" in line]
+    assert len(lines) == len(rows)
+    for line, row in zip(lines, rows):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == "0" and cells[2] == f"{int(row['step']):,}"
+        assert cells[3:] == [form.format(float(row[key])) if row.get(key) else "-" for key, _, form in DIAGNOSTICS]
+    assert cells[3] != "-" and cells[-1] != "-"  # the residual and alpha are logged
+    every = int(rows[-1]["step"])
+    assert len(diagnostics_table([tiny_run], every).splitlines()) == 2 + 1
+    bad = run_module("training.plot", str(tiny_run), "--diagnostics", "--every", "-5")
+    assert bad.returncode == 2 and "--every must be 0 or more" in bad.stderr
+
+
 MUJOCO_TASKS = [
     "Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "InvertedDoublePendulum-v5",
     "InvertedPendulum-v5", "Pusher-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5",

@@ -1,13 +1,14 @@
 """Learning curves of one or more runs, standard and one-step, mean and std over seeds.
 
-    python -m training.plot RUN [RUN ...] --out FIG.png [--table]
+    python -m training.plot RUN [RUN ...] --out FIG.png [--table] [--diagnostics [--every STEPS]]
 
 A RUN is a run folder, a ``metrics.csv``, or a sweep folder (``training.sweep``: its
 trials, grouped by task and variant). Runs that differ only in their seed are grouped
 into one curve (mean, shaded one std); runs of several tasks give one figure per task
 (``FIG-TASK.png``). ``--table`` prints, as markdown, the last
 common evaluation of each group: mean and std over seeds of the seeds' mean returns, and
-each seed's value.
+each seed's value. ``--diagnostics`` prints each run's decoupled-prefix diagnostics
+(``diag/...``, logged with every evaluation) and alpha over training.
 """
 
 from __future__ import annotations
@@ -150,6 +151,43 @@ def summary_table(runs: list[Path]) -> str:
     return "\n".join(lines)
 
 
+# The decoupled-prefix diagnostics (training.diagnostics) and alpha, as tabulated.
+DIAGNOSTICS = (
+    ("diag/residual_t0", "residual t=0", "{:.3f}"),
+    ("diag/residual_prefix_end", "residual t=(K-L)/K", "{:.3f}"),
+    ("diag/one_step_gap", "one-step gap", "{:.3f}"),
+    ("diag/rl_fm_grad_ratio", "RL/fm grad ratio", "{:.2f}"),
+    ("diag/rl_fm_grad_cosine", "cosine", "{:.2f}"),
+    ("diag/surrogate_log_prob", "surrogate log p", "{:.2f}"),
+    ("diag/mc_log_prob", "MC log p", "{:.2f}"),
+    ("train/alpha", "alpha", "{:.4f}"),
+)
+
+
+def diagnostics_table(runs: list[Path], every: int = 0) -> str:
+    """Markdown table of each run's diagnostics at its evaluations (at multiples of
+    ``every`` env steps when given); '-' where a run did not log one (the gradient ratio
+    exists only with a shared prefix network)."""
+    lines = [
+        "| run | seed | step | " + " | ".join(title for _, title, _ in DIAGNOSTICS) + " |",
+        "|---|---|---|" + "---|" * len(DIAGNOSTICS),
+    ]
+    for run in expand_sweeps(runs):
+        folder = run.parent if run.name == METRICS_FILE else run
+        config = folder / CONFIG_FILE
+        seed = json.loads(config.read_text()).get("seed", "-") if config.exists() else "-"
+        rows = read_metrics(folder)
+        if not rows:
+            raise ValueError(f"{folder} has no {METRICS_FILE}")
+        for row in rows:
+            step = int(row["step"])
+            if every and step % every:
+                continue
+            cells = [form.format(float(row[key])) if row.get(key) else "-" for key, _, form in DIAGNOSTICS]
+            lines.append(f"| {_label(folder)} | {seed} | {step:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = argparse.ArgumentParser(prog="python -m training.plot", description=__doc__.split("\n\n")[0])
@@ -157,13 +195,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="PNG file to write")
     parser.add_argument("--title", default=None, help="title prefix")
     parser.add_argument("--table", action="store_true", help="print the markdown summary of the last evaluation")
+    parser.add_argument(
+        "--diagnostics", action="store_true", help="print each run's decoupled-prefix diagnostics as markdown"
+    )
+    parser.add_argument(
+        "--every", type=int, default=0, metavar="STEPS", help="--diagnostics at multiples of STEPS only"
+    )
     args = parser.parse_args(argv)
-    if args.out is None and not args.table:
-        print("error: give --out FIG.png, --table, or both", file=sys.stderr)
+    if args.out is None and not (args.table or args.diagnostics):
+        print("error: give --out FIG.png, --table, --diagnostics, or several", file=sys.stderr)
+        return 2
+    if args.every < 0:
+        print(f"error: --every must be 0 or more, got {args.every}", file=sys.stderr)
         return 2
     try:
         if args.table:
             print(summary_table(args.runs))
+        if args.diagnostics:
+            print(diagnostics_table(args.runs, args.every))
         if args.out is not None:
             by_task = runs_by_task(expand_sweeps(args.runs))
             if len(by_task) == 1:
