@@ -32,12 +32,17 @@ MC_COMPONENTS = 256  # mixture components per state
 MC_SAMPLES = 64  # sampled actions per state
 
 
-def straightening_residual(agent, obs: torch.Tensor, u0: torch.Tensor, u_target: torch.Tensor, t: float) -> float:
-    """Eq. lfm's residual at one time ``t`` for every row, averaged."""
+def field_residual(field, obs: torch.Tensor, u0: torch.Tensor, u_target: torch.Tensor, t: float) -> float:
+    """Eq. lfm's residual of one velocity field at one time ``t`` for every row, averaged."""
     t_col = torch.full((obs.shape[0], 1), t, device=obs.device)
     x_t = t_col * u_target + (1.0 - t_col) * u0
-    velocity, _ = agent.fields.ode(obs, x_t, t_col)
+    velocity, _ = field(obs, x_t, t_col)
     return float((velocity - (u_target - u0)).pow(2).sum(-1).mean())
+
+
+def straightening_residual(agent, obs: torch.Tensor, u0: torch.Tensor, u_target: torch.Tensor, t: float) -> float:
+    """Eq. lfm's residual of the agent's v_ode at one time ``t``, averaged over rows."""
+    return field_residual(agent.fields.ode, obs, u0, u_target, t)
 
 
 def gradient_alignment(agent, batch: Batch) -> tuple[float, float]:
