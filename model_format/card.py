@@ -97,7 +97,8 @@ class SamplerSpec(_Strict):
 
 
 class EvalResult(_Strict):
-    """Return of one evaluation protocol at the end of training."""
+    """Return of one evaluation protocol: the last one of training, or an offline
+    evaluation recorded by ``training.evaluate --record``."""
 
     steps: int
     candidates: int
@@ -107,6 +108,9 @@ class EvalResult(_Strict):
     # Share of the episodes that reach the env's time limit (Walker2d-v5: 1000 steps
     # without falling); None where the env has no time limit or the run predates it.
     full_length: float | None = Field(None, ge=0, le=1)
+    # Env seed of the first episode (episode i uses first_env_seed + i); None in cards
+    # written before it was recorded.
+    first_env_seed: int | None = None
 
 
 class TrainingInfo(_Strict):

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
 import torch
 
-from model_format import read_card, transport_plan
+from model_format import load_card, read_card, transport_plan
 from model_format.runtime import OnnxPolicy
 from tests.conftest import run_module
 from training.checkpoint import load_checkpoint, load_config, save_checkpoint
 from training.export import build_networks, export_run, parity_gap
 from training.flow import score_candidates
+from training.protocols import EVAL_SEED_OFFSET
 
 
 @pytest.fixture(scope="module")
@@ -186,6 +188,36 @@ def test_offline_evaluation_grid(tiny_model):
     ]:
         bad = run_module("training.evaluate", str(tiny_model), *args)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(tiny_model, tmp_path):
+    model = tmp_path / "MultiGoal-v0"
+    shutil.copytree(tiny_model, model)
+    before = read_card(model)
+    onnx = {name: (model / name).read_bytes() for name in before.files}
+    args = ["--steps", "4", "1", "--candidates", "4", "--episodes", "3", "--seed", "1000"]
+    proc = run_module("training.evaluate", str(model), *args, "--record", "--json", check=True)
+    rows = {(r["steps"], r["candidates"]): r for r in json.loads(proc.stdout)}
+    after = load_card(model)  # the file hashes still hold
+    for protocol, k in (("standard", before.sampler.steps), ("one_step", 1)):
+        result, row = after.eval[protocol], rows[(k, 4)]
+        assert (result.steps, result.candidates, result.episodes) == (k, 4, 3)
+        assert (result.return_mean, result.return_std, result.full_length) == (
+            row["mean"],
+            row["std"],
+            row["full_length"],
+        )
+        assert result.first_env_seed == 1000 + EVAL_SEED_OFFSET
+    assert after.model_copy(update={"eval": before.eval}) == before  # only eval changed
+    assert {name: (model / name).read_bytes() for name in before.files} == onnx
+    # The same grid with the card's seeds gives the same numbers: the record is the evaluation.
+    again = json.loads(run_module("training.evaluate", str(model), *args, "--json", check=True).stdout)
+    assert again[0]["mean"] == after.eval["standard"].return_mean
+    # A grid without one protocol is refused before it runs, and the card is untouched.
+    card_bytes = (model / "model.json").read_bytes()
+    bad = run_module("training.evaluate", str(model), "--steps", "4", "--candidates", "4", "--record")
+    assert bad.returncode == 2 and "--record needs the one_step protocol's K=1 N=4" in bad.stderr
+    assert (model / "model.json").read_bytes() == card_bytes and not list(model.glob(".*tmp*"))
 
 
 def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):

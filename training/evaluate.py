@@ -5,6 +5,13 @@
 Uses the evaluation seeds of ``training.train`` (seed + 100000 + episode), the tail
 dropped as in the paper's evaluation; prints one row per (K, N) with the return's mean
 and std, and the NFE per action. ``--json`` prints the rows as JSON.
+
+``--record`` writes the two protocols' rows (K = the model's K and K = 1, at the N of the
+card's evaluation, 4 by default) into the folder's ``model.json`` as its ``eval``, with
+the episodes and env seeds used; the ONNX files are untouched and the card is replaced
+atomically (a serving process picks it up on its next reload):
+
+    python -m training.evaluate models/Walker2d-v5 --steps 4 1 --candidates 4 1 --episodes 50 --seed 1000 --record
 """
 
 from __future__ import annotations
@@ -18,9 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from envs import UsageError, make_env, run_episodes
-from model_format import ModelFolderError
+from model_format import CARD_FILE, EvalResult, ModelFolderError, load_card
 from training.config import check_flags
-from training.protocols import EVAL_SEED_OFFSET
+from training.files import atomic_write_text
+from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 
 
 def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:
@@ -51,6 +59,44 @@ def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episode
     return rows
 
 
+def protocol_cells(card, steps: list[int], candidates: list[int]) -> dict[str, tuple[int, int]]:
+    """(K, N) of each protocol for ``--record``: the model's K and 1, at the N of the
+    card's evaluation (4 where it has none); refused unless the grid holds both."""
+    cells = {}
+    for protocol in PROTOCOLS:
+        k = protocol_steps(card.sampler.steps, protocol)
+        n = card.eval[protocol].candidates if protocol in card.eval else 4
+        if k not in steps or n not in candidates:
+            raise UsageError(
+                f"--record needs the {protocol} protocol's K={k} N={n} in the grid: "
+                f"add {k} to --steps and {n} to --candidates"
+            )
+        cells[protocol] = (k, n)
+    return cells
+
+
+def record(folder: Path, rows: list[dict], episodes: int, seed: int) -> dict[str, EvalResult]:
+    """Write the protocols' rows of an evaluation into ``model.json`` as its ``eval``
+    (atomically, the file hashes checked first); returns what was recorded."""
+    card = load_card(folder)
+    cells = protocol_cells(card, [r["steps"] for r in rows], [r["candidates"] for r in rows])
+    recorded = {}
+    for protocol, (k, n) in cells.items():
+        row = next(r for r in rows if (r["steps"], r["candidates"]) == (k, n))
+        recorded[protocol] = EvalResult(
+            steps=k,
+            candidates=n,
+            episodes=episodes,
+            return_mean=row["mean"],
+            return_std=row["std"],
+            full_length=row["full_length"],
+            first_env_seed=seed + EVAL_SEED_OFFSET,
+        )
+    updated = card.model_copy(update={"eval": card.eval | recorded})
+    atomic_write_text(folder / CARD_FILE, updated.model_dump_json(indent=2) + "\n")
+    return recorded
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; a bad folder or env prints one line and exits 2."""
     p = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0])
@@ -60,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=10, help="episodes per (K, N)")
     p.add_argument("--seed", type=int, default=0, help="training seed whose evaluation seeds to use")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--record", action="store_true", help="write both protocols' results into the folder's model.json")
     args = p.parse_args(argv)
     checks = [
         (min(args.steps) >= 1, "--steps must be at least 1"),
@@ -69,7 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     ]
     try:
         check_flags(checks, UsageError)
+        if args.record:  # a grid that cannot be recorded is refused before it runs
+            protocol_cells(load_card(args.model), args.steps, args.candidates)
         rows = evaluate_grid(args.model, args.steps, args.candidates, args.episodes, args.seed)
+        recorded = record(args.model, rows, args.episodes, args.seed) if args.record else {}
     except (ModelFolderError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -84,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         if "goals" in r:
             line += ", goals " + " ".join(f"{g}:{c}" for g, c in r["goals"].items())
         print(line)
+    for protocol, result in recorded.items():
+        print(f"recorded eval.{protocol} (K={result.steps} N={result.candidates}) in {args.model / CARD_FILE}")
     return 0
 
 

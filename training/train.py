@@ -64,6 +64,7 @@ def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
             "return_mean": float(returns.mean()),
             "return_std": float(returns.std()),
             "full_length": float(np.mean([e.length >= time_limit for e in episodes])) if time_limit else None,
+            "first_env_seed": config.seed + EVAL_SEED_OFFSET,
         }
     return results
 
