@@ -104,9 +104,16 @@ def test_precision_auto_follows_the_hardware(monkeypatch):
 
     monkeypatch.setattr(precision, "cpu_bf16_matmul", lambda: True)
     assert precision.resolve_precision("auto", torch.device("cpu")) == "bf16"
+    assert precision.resolve_precision("auto", torch.device("cpu"), resumed="fp32") == "fp32"  # a run keeps its own
+    assert precision.resolve_precision("fp32", torch.device("cpu"), resumed="bf16") == "fp32"  # unless asked
+    assert precision.resolve_precision("auto", torch.device("cuda")) == "fp32"  # not measured on CUDA
     monkeypatch.setattr(precision, "cpu_bf16_matmul", lambda: False)
     assert precision.resolve_precision("auto", torch.device("cpu")) == "fp32"
+    assert precision.resolve_precision("auto", torch.device("cpu"), resumed="bf16") == "bf16"
     assert precision.resolve_precision("bf16", torch.device("cpu")) == "bf16"
+    from training.config import TrainConfig
+
+    assert TrainConfig().precision == "auto"  # the default (bf16 where the CPU multiplies it in hardware)
 
 
 def test_acting_at_batch_one_runs_on_one_thread_and_restores_the_count(monkeypatch):

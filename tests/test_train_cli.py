@@ -76,8 +76,13 @@ def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
                check=True)  # fmt: skip
     assert load_checkpoint(out).step == 400
     run_module("training.export", str(out), "--out", str(tmp_path / "model"), check=True)
+    # The default (auto) keeps a resumed run's precision: this one was switched to fp32.
+    run_module("training.train", *TINY, "--steps", "600", "--out", str(out), "--resume", check=True)
+    assert json.loads((out / "config.json").read_text())["precision"] == "fp32"
+    assert load_checkpoint(out).step == 600
+    # A new run with the default picks bf16 where the CPU multiplies it in hardware.
     auto = tmp_path / "auto"
-    run_module("training.train", *TINY, "--steps", "200", "--precision", "auto", "--out", str(auto), check=True)
+    run_module("training.train", *TINY, "--steps", "200", "--out", str(auto), check=True)
     from training.precision import cpu_bf16_matmul
 
     expected = "bf16" if cpu_bf16_matmul() else "fp32"

@@ -129,7 +129,8 @@ class TRFPAgent:
 
         # What the update's forward and backward passes run on: the fp32 modules, or bf16
         # working copies of them (training.precision); acting, evaluation, diagnostics and
-        # export use the fp32 modules (``self.modules``).
+        # export use the fp32 modules (``self.modules``). The trainer resolves ``auto``
+        # before it builds the agent; an agent built directly with ``auto`` computes in fp32.
         self.modules = Compute(self.fields, self.critic, self.critic_target)
         self.compute = self.modules
         if config.precision == "bf16":

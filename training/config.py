@@ -69,10 +69,11 @@ class TrainConfig:
     checkpoint_every: int = _opt(10000, "env steps between checkpoints (also at each exit)")
     device: str = _opt("auto", "torch device", choices=("auto", "cpu", "cuda"))
     precision: str = _opt(
-        "fp32",
+        "auto",
         "update compute: fp32, or bf16 (forward and backward in bf16 on copies of fp32 master weights with "
-        "fp32 Adam state; targets, log-densities, losses and alpha in fp32); auto: bf16 where the CPU or GPU "
-        "multiplies bf16 in hardware (the run's config.json records the choice)",
+        "fp32 Adam state; targets, log-densities, losses and alpha in fp32); auto: bf16 on a CPU that "
+        "multiplies bf16 in hardware (AMX or AVX512-BF16), else fp32 (CUDA included: not measured there), "
+        "and on --resume the run's own precision (the run's config.json records the choice)",
         choices=("auto", "fp32", "bf16"),
     )
     threads: int = _opt(0, "torch intra-op threads (0 = torch's default)")

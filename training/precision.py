@@ -11,7 +11,10 @@ time features, the flow states, the log-densities, the Bellman target, the losse
 alpha stay fp32.
 
 bf16 pays only where the CPU multiplies bf16 in hardware (AMX or AVX512-BF16: matmuls
-~4x the fp32 rate on 512x256 layers here); elsewhere ``auto`` keeps fp32.
+~4x the fp32 rate on 512x256 layers here); elsewhere ``auto``, the default, keeps fp32.
+It is the default there because it learned as fp32 does on InvertedPendulum-v5 and on
+Hopper-v5 (2 seeds at 100K inside fp32's seed spread) at 1.44x fp32's env steps/s on
+one thread (docs/throughput.md). On CUDA ``auto`` keeps fp32: not measured there.
 """
 
 from __future__ import annotations
@@ -34,13 +37,16 @@ def cpu_bf16_matmul() -> bool:
     return any(flag in flags for flag in CPU_BF16_FLAGS)
 
 
-def resolve_precision(requested: str, device: torch.device) -> str:
-    """``fp32`` or ``bf16`` for a run: ``auto`` is bf16 on CUDA with bf16 support and on
-    CPUs with bf16 matmul hardware, fp32 elsewhere."""
+def resolve_precision(requested: str, device: torch.device, resumed: str | None = None) -> str:
+    """``fp32`` or ``bf16`` for a run: ``auto`` is the resumed run's own precision
+    (``resumed``, from its config.json), else bf16 on CPUs with bf16 matmul hardware and
+    fp32 elsewhere (on CUDA too, where bf16 learning was not measured)."""
     if requested != "auto":
         return requested
+    if resumed in ("fp32", "bf16"):
+        return resumed  # a run keeps its precision unless asked otherwise
     if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        return "fp32"
     return "bf16" if cpu_bf16_matmul() else "fp32"
 
 

@@ -126,9 +126,10 @@ class TrainingRun:
     def __init__(self, config: TrainConfig, out: Path, resume: bool = False, command: str = ""):
         config.validate()
         self.device = resolve_device(config.device)
-        config.precision = resolve_precision(config.precision, self.device)  # recorded in config.json
         self.config, self.out, self.command = config, out, command
         self.resuming = prepare_run_dir(out, config, resume)
+        saved = load_config(out).precision if self.resuming else None  # auto keeps a resumed run's
+        config.precision = resolve_precision(config.precision, self.device, saved)  # recorded in config.json
         flush_subnormals()  # before torch starts its worker threads (training.numerics)
         if config.threads:
             torch.set_num_threads(config.threads)
