@@ -21,8 +21,9 @@ import torch
 
 from envs import UsageError
 from model_format import transport_plan
+from training.agent import build_sampler
 from training.diagnostics import field_residual
-from training.export import build_card, build_networks, load_run
+from training.export import build_networks, load_run
 from training.flow import integrate
 from training.numerics import flush_subnormals
 
@@ -31,7 +32,7 @@ def profile(run: Path, states: int, seed: int) -> list[str]:
     """Markdown rows of one run: one per time, then the prefix end's distance to the line."""
     config, state = load_run(run, allow_unfinished=True)
     fields, _ = build_networks(config, state)
-    sampler = build_card(run.name, config, state).sampler
+    sampler = build_sampler(config)
     if state.buffer["size"] == 0:
         raise UsageError(f"{run}: the checkpoint's replay buffer is empty")
     generator = torch.Generator().manual_seed(seed)

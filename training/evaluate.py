@@ -75,11 +75,12 @@ def protocol_cells(card, steps: list[int], candidates: list[int]) -> dict[str, t
     return cells
 
 
-def record(folder: Path, rows: list[dict], episodes: int, seed: int) -> dict[str, EvalResult]:
-    """Write the protocols' rows of an evaluation into ``model.json`` as its ``eval``
+def record(
+    folder: Path, rows: list[dict], cells: dict[str, tuple[int, int]], episodes: int, seed: int
+) -> dict[str, EvalResult]:
+    """Write the rows of ``cells`` (``protocol_cells``) into ``model.json`` as its ``eval``
     (atomically, the file hashes checked first); returns what was recorded."""
     card = load_card(folder)
-    cells = protocol_cells(card, [r["steps"] for r in rows], [r["candidates"] for r in rows])
     recorded = {}
     for protocol, (k, n) in cells.items():
         row = next(r for r in rows if (r["steps"], r["candidates"]) == (k, n))
@@ -116,10 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     ]
     try:
         check_flags(checks, UsageError)
-        if args.record:  # a grid that cannot be recorded is refused before it runs
-            protocol_cells(load_card(args.model), args.steps, args.candidates)
+        # A grid that cannot be recorded is refused before it runs.
+        cells = protocol_cells(load_card(args.model), args.steps, args.candidates) if args.record else None
         rows = evaluate_grid(args.model, args.steps, args.candidates, args.episodes, args.seed)
-        recorded = record(args.model, rows, args.episodes, args.seed) if args.record else {}
+        recorded = record(args.model, rows, cells, args.episodes, args.seed) if cells else {}
     except (ModelFolderError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
