@@ -81,6 +81,9 @@ def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir)
     figures = json.loads(proc.stdout)
     assert figures["grpc"]["requests"] == figures["grpc_echo"]["requests"] == 20
     assert figures["grpc_batch_ratio"] > 0 and figures["raw_batch_ratio"] > 0
+    # the in-process baseline runs in the same alternating blocks as the served batches
+    batches = figures["in_process_batch"], figures["raw_batch"], figures["grpc_batch"]
+    assert len({case["requests"] for case in batches}) == 1, batches
     app = figures["app_path_us"]
     assert 0 < app["echo"] and 0 < app["service_no_compute"] < app["service"] * 2, app
     assert 0 < app["compute"] < app["service"], app  # the ONNX call is timed inside the request

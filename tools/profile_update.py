@@ -1,6 +1,6 @@
 """Where one TRFP update spends its time: torch profiler table of 20 updates.
 
-    python -m tools.profile_update [--env Hopper-v5] [--threads 2] [--rows 25]
+    python -m tools.profile_update [--env Hopper-v5] [--threads 2] [--rows 25] [--precision auto]
 
 Times 100 updates at the paper's sizes on a filled buffer (random transitions), then
 prints torch's profiler table (self CPU time by operator) for 20 more, with the share
@@ -21,6 +21,7 @@ from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
 from training.numerics import flush_subnormals
+from training.precision import resolve_precision
 
 MATMULS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
 
@@ -31,10 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", default="Hopper-v5")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--rows", type=int, default=25, help="rows of the profiler table")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto", help="as the trainer's flag")
     args = p.parse_args(argv)
     flush_subnormals()
     torch.set_num_threads(args.threads)
-    config = TrainConfig(env=args.env)
+    precision = resolve_precision(args.precision, torch.device("cpu"))
+    config = TrainConfig(env=args.env, precision=precision)
     env = make_env(args.env, seed=0)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(0)
@@ -56,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     print(events.table(sort_by="self_cpu_time_total", row_limit=args.rows))
     flops = trfp_update_flops(config, obs_dim, act_dim)
     print(
-        f"update {update_ms:.2f} ms ({1e3 / update_ms:.1f}/s); under the profiler, matmuls are "
+        f"{precision}: update {update_ms:.2f} ms ({1e3 / update_ms:.1f}/s); under the profiler, matmuls are "
         f"{100 * matmul_us / total_us:.0f}% of self CPU time, {matmul_us / 20 / 1e3:.2f} ms per update, "
         f"{flops / (matmul_us / 20 / 1e6) / 1e9:.0f} GFLOP/s on {flops / 1e9:.2f} GFLOP"
     )

@@ -323,8 +323,9 @@ def _summary(latencies: list[float], wall: float) -> dict:
     }
 
 
-def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) -> float:
-    """ONNX Runtime's own time per call for the same request, in process."""
+def in_process_sender(model_dir: Path, model: str, body: dict) -> Callable[[], object]:
+    """The request's ``OnnxPolicy.act`` call made in process, with the service's default
+    thread settings (1 intra-op thread for small calls, 2 for large ones)."""
     from model_format.runtime import OnnxPolicy
     from service.settings import Settings
 
@@ -332,11 +333,17 @@ def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) 
     policy = OnnxPolicy(model_dir / model, defaults["ort_threads"].default, defaults["ort_wide_threads"].default)
     rows = body.get("observations") or [body["observation"]]
     obs = np.asarray(rows, np.float32)
+    return lambda: policy.act(obs, body["steps"], body["candidates"])
+
+
+def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) -> float:
+    """ONNX Runtime's own time per call for the same request, in process."""
+    call = in_process_sender(model_dir, model, body)
     for _ in range(10):
-        policy.act(obs, body["steps"], body["candidates"])
+        call()
     started = time.perf_counter()
     for _ in range(repeats):
-        policy.act(obs, body["steps"], body["candidates"])
+        call()
     return (time.perf_counter() - started) / repeats * 1e3
 
 
@@ -455,9 +462,15 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
             "grpc_echo": grpc_sender(echo_channel, one),
         }
         out.update(interleaved(senders, requests))
-        batched = {"raw_batch": http_sender(to_service, batch, raw=True), "grpc_batch": grpc_sender(channel, batch)}
-        out.update(interleaved(batched, max(20, requests // 10), rounds=5))
-    out["in_process_ms"] = ort_compute_ms(model_dir, model, batch, repeats=max(50, requests // 4))
+        # The in-process call goes in the same alternating blocks as the served ones: measured
+        # after them, the VM's drift moved the batch ratios by 0.1 from run to run.
+        batched = {
+            "raw_batch": http_sender(to_service, batch, raw=True),
+            "grpc_batch": grpc_sender(channel, batch),
+            "in_process_batch": in_process_sender(model_dir, model, batch),
+        }
+        out.update(interleaved(batched, max(40, requests // 5), rounds=10))
+    out["in_process_ms"] = 1e3 / out["in_process_batch"]["requests_per_s"]
     out["in_process_k1_ms"] = ort_compute_ms(model_dir, model, one, repeats=requests)
     out["app_path_us"] = app_path_us(model_dir, model, one, requests)
     in_process_obs_s = 256 / (out["in_process_ms"] / 1e3)
