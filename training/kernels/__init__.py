@@ -37,7 +37,7 @@ def compiled_mish() -> ModuleType | None:
                 "trfp_mish",
                 cpp_sources=[SOURCE.read_text()],
                 functions=["mish_forward", "mish_backward"],
-                extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp"],
+                extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"],
                 extra_ldflags=["-fopenmp"],
             )
         except Exception as exc:  # a missing ninja, a failed build: fall back, do not stop the run
