@@ -114,3 +114,84 @@ def test_throughput_bench_and_update_profile_print_their_figures():
     profile = run_module("tools.profile_update", "--threads", "1", "--rows", "3")
     assert profile.returncode == 0, profile.stderr
     assert "aten::" in profile.stdout and "GFLOP/s on 2.20 GFLOP" in profile.stdout
+
+
+def _fake_run(folder, config: dict, rows: list[dict]) -> None:
+    """A run folder as the trainer and training.baselines write it (config.json, metrics.csv)."""
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(config))
+    header = list(rows[0])
+    lines = [",".join(header)] + [",".join(str(r[k]) for k in header) for r in rows]
+    (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
+
+
+def _fake_grid(root, returns: dict, seeds=(0, 1, 2), sac: dict | None = None, ablation: bool = True) -> None:
+    """TRFP runs {(task, variant): (standard, one_step) per seed} at 50K and 100K, SAC runs
+    {task: return per seed}, and an entropy-ablation run that must not count."""
+    for (task, variant), values in returns.items():
+        for seed, (standard, one_step) in zip(seeds, values):
+            rows = [
+                {"step": step, "standard_return_mean": standard * f, "one_step_return_mean": one_step * f}
+                for step, f in ((50_000, 0.5), (100_000, 1.0))
+            ]
+            config = {"env": task, "seed": seed, "prefix_network": variant, "surrogate_u0": True}
+            _fake_run(root / f"{task}-{variant}-s{seed}", config, rows)
+    for task, values in (sac or {}).items():
+        for seed, value in zip(seeds, values):
+            config = {"env": task, "seed": seed, "algorithm": "SAC (stable-baselines3)"}
+            _fake_run(root / f"{task}-sac-s{seed}", config, [{"step": 100_000, "return_mean": value}])
+    if ablation:  # far ahead on every task: counted, it would flip the decision
+        config = {"env": "A-v5", "seed": 0, "prefix_network": "shared", "surrogate_u0": False}
+        _fake_run(
+            root / "A-v5-nou0-s0", config, [{"step": 100_000, "standard_return_mean": 1e6, "one_step_return_mean": 1e6}]
+        )
+
+
+def test_prefix_decision_applies_the_fixed_rule(tmp_path):
+    # One-step: separate ahead on A (1200 against 1000, task mean 1100), even on B (500):
+    # scores 1200/1100 + 1 = 2.09 against 1000/1100 + 1 = 1.91, a gap of 0.18: separate.
+    returns = {
+        ("A-v5", "shared"): [(1000, 1000)] * 3,
+        ("A-v5", "separate"): [(1000, 1200)] * 3,
+        ("B-v5", "shared"): [(500, 490), (520, 500), (480, 510)],
+        ("B-v5", "separate"): [(500, 500)] * 3,
+    }
+    _fake_grid(tmp_path / "a", returns, sac={"A-v5": [1100, 1100, 1100], "B-v5": [400, 600, 500]})
+    proc = run_module("tools.prefix_decision", *map(str, sorted((tmp_path / "a").iterdir())))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "**Default: `separate`** (one_step scores" in proc.stdout
+    assert "A-v5: one-step 1200.0 is 120% of standard (met); against SAC's mean 1100.0: met" in proc.stdout
+    assert "B-v5: one-step 500.0 is 100% of standard (met); against SAC's mean 500.0: met" in proc.stdout
+
+    # One-step within the margin, standard decides (shared ahead by 0.2 there).
+    returns = {
+        ("A-v5", "shared"): [(1200, 1000)] * 3,
+        ("A-v5", "separate"): [(1000, 1000)] * 3,
+        ("B-v5", "shared"): [(500, 500)] * 3,
+        ("B-v5", "separate"): [(500, 510)] * 3,
+    }
+    _fake_grid(tmp_path / "b", returns)
+    proc = run_module("tools.prefix_decision", *map(str, sorted((tmp_path / "b").iterdir())))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "**Default: `shared`** (standard scores" in proc.stdout
+    assert "83% of standard (NOT met); SAC: 0 of 3 seeds, not checked" in proc.stdout
+
+    # Both within the margin: shared stays.
+    returns = {(t, v): [(1000, 1000)] * 3 for t in ("A-v5", "B-v5") for v in ("shared", "separate")}
+    _fake_grid(tmp_path / "c", returns, ablation=False)
+    proc = run_module("tools.prefix_decision", *map(str, sorted((tmp_path / "c").iterdir())))
+    assert proc.returncode == 0 and "both protocols' scores within 0.1: shared stays" in proc.stdout
+
+
+def test_prefix_decision_decides_nothing_on_part_of_the_grid(tmp_path):
+    returns = {(t, v): [(1000, 1000)] * 3 for t in ("A-v5", "B-v5") for v in ("shared", "separate")}
+    _fake_grid(tmp_path, returns, ablation=False)
+    short = tmp_path / "B-v5-separate-s2" / "metrics.csv"  # stopped at 50K
+    short.write_text("\n".join(short.read_text().splitlines()[:2]) + "\n")
+    proc = run_module("tools.prefix_decision", *map(str, sorted(tmp_path.iterdir())))
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "not decided: 1 trial(s)" in proc.stdout and "- B-v5 separate seed 2" in proc.stdout
+    assert "Default" not in proc.stdout
+    (tmp_path / "notarun").mkdir()
+    proc = run_module("tools.prefix_decision", str(tmp_path / "notarun"))
+    assert proc.returncode == 2 and "is not a run folder" in proc.stderr and "Traceback" not in proc.stderr
