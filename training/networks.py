@@ -144,7 +144,9 @@ class FlowActor(nn.Module):
         out = run_mlp(self.linear_layers(), torch.cat([obs, u, time_features(t, self.frequencies)], dim=-1))
         if not self.sigma_head:
             return out, None
-        velocity, raw = out.split(self.act_dim, dim=-1)
+        # Contiguous halves: elementwise ops on the strided [B, A] views of ``out`` take
+        # torch's slow path (tanh on [512, 3]: 34 against 3 us here).
+        velocity, raw = (half.contiguous() for half in out.split(self.act_dim, dim=-1))
         log_sigma = LOG_SIGMA_MIN + 0.5 * (LOG_SIGMA_MAX - LOG_SIGMA_MIN) * (torch.tanh(raw) + 1.0)
         return velocity, log_sigma
 
