@@ -24,29 +24,12 @@ from training.flow import (
 )
 from training.networks import FlowActor, TwinCritic, VelocityFields
 from training.numerics import one_thread
+from training.optim import adam, adam_step, load_optimizer
 from training.precision import Bf16Copy
 
 # Acting calls of at most this many rows (observations x candidates) run on one thread:
 # below it, splitting each small matmul over threads costs more than it saves.
 SMALL_ROWS = 64
-
-
-def adam(params, lr: float) -> torch.optim.Adam:
-    """Adam with PyTorch's fused kernel (one pass over all parameters): on CPU, where the
-    default is a per-parameter loop of ~15 ops each, it cut a Hopper-v5 update from 24.5
-    to 22.1 ms (docs/throughput.md). Same update rule, same state, other rounding."""
-    params = list(params)
-    fused = all(p.device.type in ("cpu", "cuda") for p in params)
-    return torch.optim.Adam(params, lr=lr, fused=fused or None)
-
-
-def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """``load_state_dict``, keeping this optimizer's kernel choice: torch takes every group
-    setting from the saved state, so a checkpoint from before fused Adam would unfuse it."""
-    kernels = [(group.get("fused"), group.get("foreach")) for group in optimizer.param_groups]
-    optimizer.load_state_dict(state)
-    for group, (fused, foreach) in zip(optimizer.param_groups, kernels):
-        group["fused"], group["foreach"] = fused, foreach
 
 
 class Compute(NamedTuple):
@@ -248,7 +231,7 @@ class TRFPAgent:
         metrics.update(alpha_metrics)
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self.alpha_opt.step()
+        adam_step(self.alpha_opt)
 
         metrics.update({"train/alpha": self.alpha.detach(), "train/log_prob": log_prob.detach().mean()})
         return metrics
@@ -258,10 +241,10 @@ class TRFPAgent:
         gradients go to the masters first and the copies are refreshed after."""
         if isinstance(network, Bf16Copy):
             network.grads_to_masters()
-            optimizer.step()
+            adam_step(optimizer)
             network.refresh()
         else:
-            optimizer.step()
+            adam_step(optimizer)
 
     def actor_loss(
         self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor

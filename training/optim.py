@@ -1,0 +1,100 @@
+"""Adam for the update: PyTorch's fused kernel, called without ``Optimizer.step``'s
+Python bookkeeping.
+
+An update takes three optimizer steps (critic, actor, alpha; four with a separate
+v_ode). ``torch.optim.Adam.step`` spends ~0.25 ms per call in Python around the fused
+kernel on this machine (grouping tensors by device and dtype, hooks, state checks)
+against ~0.15 ms in the kernel for a 3x256 actor, so ``adam_step`` makes the same kernel
+call on the optimizer's own state: same update, same rounding, and the state dict is
+torch's own, so checkpoints load either way.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with PyTorch's fused kernel (one pass over all parameters): on CPU, where the
+    default is a per-parameter loop of ~15 ops each, it cut a Hopper-v5 update from 24.5
+    to 22.1 ms (docs/throughput.md). Same update rule, same state, other rounding."""
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None)
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """``load_state_dict``, keeping this optimizer's kernel choice: torch takes every group
+    setting from the saved state, so a checkpoint from before fused Adam would unfuse it."""
+    kernels = [(group.get("fused"), group.get("foreach")) for group in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, (fused, foreach) in zip(optimizer.param_groups, kernels):
+        group["fused"], group["foreach"] = fused, foreach
+
+
+def _direct_call_applies(optimizer: torch.optim.Optimizer) -> bool:
+    """Whether ``adam_step`` may call the fused kernel itself: a fused CPU Adam with
+    float hyperparameters, no AMSGrad/maximize/weight decay and state for every parameter
+    that has a gradient (the first step, which creates the state, goes through torch)."""
+    if not isinstance(optimizer, torch.optim.Adam):
+        return False
+    for group in optimizer.param_groups:
+        if not group.get("fused") or group["amsgrad"] or group["maximize"] or group["weight_decay"]:
+            return False
+        if group.get("decoupled_weight_decay") or any(isinstance(group[k], torch.Tensor) for k in ("lr", "betas")):
+            return False
+        with_grad = [p for p in group["params"] if p.grad is not None]
+        if len({p.dtype for p in with_grad}) > 1:
+            return False
+        for p in with_grad:
+            if p.device.type != "cpu" or "exp_avg" not in optimizer.state[p]:
+                return False
+    return True
+
+
+def _has_step_hooks(optimizer: torch.optim.Optimizer) -> bool:
+    """Whether step hooks are registered on this optimizer or on all optimizers (torch
+    runs them in ``step``; the direct call would skip them)."""
+    from torch.optim import optimizer as torch_optimizer
+
+    return bool(
+        optimizer._optimizer_step_pre_hooks
+        or optimizer._optimizer_step_post_hooks
+        or torch_optimizer._global_optimizer_pre_hooks
+        or torch_optimizer._global_optimizer_post_hooks
+    )
+
+
+@torch.no_grad()
+def adam_step(optimizer: torch.optim.Optimizer) -> None:
+    """``optimizer.step()``: for a fused CPU Adam past its first step, the fused kernel
+    called directly on the optimizer's state (what torch's fused path runs, Python
+    bookkeeping aside); otherwise ``optimizer.step()`` itself."""
+    if _has_step_hooks(optimizer) or not _direct_call_applies(optimizer):
+        optimizer.step()
+        return
+    for group in optimizer.param_groups:
+        params = [p for p in group["params"] if p.grad is not None]
+        if not params:
+            continue
+        states = [optimizer.state[p] for p in params]
+        steps = [s["step"] for s in states]
+        beta1, beta2 = group["betas"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params,
+            [p.grad for p in params],
+            [s["exp_avg"] for s in states],
+            [s["exp_avg_sq"] for s in states],
+            [],
+            steps,
+            amsgrad=False,
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=0.0,
+            eps=group["eps"],
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
