@@ -111,6 +111,16 @@ class EvalResult(_Strict):
     # Env seed of the first episode (episode i uses first_env_seed + i); None in cards
     # written before it was recorded.
     first_env_seed: int | None = None
+    # MultiGoal-v0: how many of the episodes ended at each goal ("0"-"3") or at none
+    # ("none"); None for other envs and in cards written before it was recorded.
+    goals: dict[Literal["0", "1", "2", "3", "none"], int] | None = None
+
+    @model_validator(mode="after")
+    def _goal_visits_fit(self) -> EvalResult:
+        counts = list((self.goals or {}).values())
+        if counts and (min(counts) < 0 or sum(counts) > self.episodes):
+            raise ValueError(f"goals {self.goals} must be counts of at most {self.episodes} episodes")
+        return self
 
 
 class TrainingInfo(_Strict):

@@ -208,6 +208,7 @@ def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(ti
             row["full_length"],
         )
         assert result.first_env_seed == 1000 + EVAL_SEED_OFFSET
+        assert result.goals == row["goals"] and sum(result.goals.values()) == 3  # MultiGoal-v0 visits
     assert after.model_copy(update={"eval": before.eval}) == before  # only eval changed
     assert {name: (model / name).read_bytes() for name in before.files} == onnx
     # The same grid with the card's seeds gives the same numbers: the record is the evaluation.

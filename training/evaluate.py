@@ -8,8 +8,9 @@ and std, and the NFE per action. ``--json`` prints the rows as JSON.
 
 ``--record`` writes the two protocols' rows (K = the model's K and K = 1, at the N of the
 card's evaluation, 4 by default) into the folder's ``model.json`` as its ``eval``, with
-the episodes and env seeds used; the ONNX files are untouched and the card is replaced
-atomically (a serving process picks it up on its next reload):
+the episodes and env seeds used (and the goal visits on MultiGoal-v0); the ONNX files are
+untouched and the card is replaced atomically (a serving process picks it up on its next
+reload):
 
     python -m training.evaluate models/Walker2d-v5 --steps 4 1 --candidates 4 1 --episodes 50 --seed 1000 --record
 """
@@ -92,6 +93,7 @@ def record(
             return_std=row["std"],
             full_length=row["full_length"],
             first_env_seed=seed + EVAL_SEED_OFFSET,
+            goals=row.get("goals"),
         )
     updated = card.model_copy(update={"eval": card.eval | recorded})
     atomic_write_text(folder / CARD_FILE, updated.model_dump_json(indent=2) + "\n")
