@@ -28,13 +28,17 @@ torch.manual_seed(0)
 
 
 class KnownField(torch.nn.Module):
-    """v(s, u, t) = 2t + 1 for every dimension, log-sigma fixed: u(1) = u(0) + 2."""
+    """v(s, u, t) = 2t + 1 for every dimension, log-sigma fixed: u(1) = u(0) + 2.
+
+    ``t`` is a [B, 1] tensor or one float for every row, as ``FlowActor`` takes it.
+    """
 
     def __init__(self, log_sigma: float = -1.0):
         super().__init__()
         self.log_sigma = log_sigma
 
     def forward(self, obs, u, t):
+        t = torch.full_like(u[:, :1], t) if isinstance(t, float) else t
         return (2.0 * t + 1.0).expand_as(u), torch.full_like(u, self.log_sigma)
 
 
@@ -85,7 +89,7 @@ def test_heun_step_counts_two_evaluations():
 
     class Counting(KnownField):
         def forward(self, obs, u, t):
-            calls.append(float(t[0]))
+            calls.append(t if isinstance(t, float) else float(t[0]))
             return super().forward(obs, u, t)
 
     step = transport_plan(4, SamplerSpec(steps=4, tail=1, solver="heun", default_candidates=1), False)[0]
@@ -114,6 +118,21 @@ def test_mish_matches_torch_and_its_gradient_is_right():
     with torch.no_grad():
         torch.testing.assert_close(mish(x), F.mish(x))
     assert torch.equal(x, before)
+
+
+def test_flow_actor_takes_one_float_time_as_every_row_at_that_time():
+    # The sampler passes its grid times as floats (their features cached); the field must
+    # be the one of a [B, 1] tensor of that time, with gradients to the weights alike.
+    actor = FlowActor(3, 2, (16, 16))
+    obs, u = torch.randn(5, 3), torch.randn(5, 2)
+    for t in (0.0, 0.25, 0.75, 1.0):
+        v_float, s_float = actor(obs, u, t)
+        v_tensor, s_tensor = actor(obs, u, torch.full((5, 1), t))
+        torch.testing.assert_close(v_float, v_tensor, rtol=0, atol=1e-6)
+        torch.testing.assert_close(s_float, s_tensor, rtol=0, atol=1e-6)
+    v_float.sum().backward()
+    assert all(p.grad is not None for p in actor.parameters())
+    assert actor(obs[:2], u[:2], 0.25)[0].shape == (2, 2)  # the cached row fits any batch
 
 
 def test_twin_critic_equals_two_separate_networks():
@@ -212,7 +231,7 @@ def test_rl_loss_gradient_only_comes_from_tail_evaluations():
 
     def record(obs, u, t):
         if torch.is_grad_enabled():
-            times.append(round(float(t[0]), 4))
+            times.append(round(t if isinstance(t, float) else float(t[0]), 4))
         return forward(obs, u, t)
 
     agent.actor.forward = record

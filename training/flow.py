@@ -49,10 +49,10 @@ def step_velocity(
     """
     actor = VelocityFields.of(actor).at(step)
     dt = step.t1 - step.t0
-    v0, log_sigma = actor(obs, u, torch.full_like(u[:, :1], step.t0))
+    v0, log_sigma = actor(obs, u, float(step.t0))
     if not step.second_order:
         return v0, log_sigma
-    v1, _ = actor(obs, torch.add(u, v0, alpha=dt), torch.full_like(u[:, :1], step.t1))
+    v1, _ = actor(obs, torch.add(u, v0, alpha=dt), float(step.t1))
     return torch.add(v0, v1).mul_(0.5), log_sigma
 
 

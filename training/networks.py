@@ -139,9 +139,19 @@ class FlowActor(nn.Module):
         that the ONNX graph builder, the weight loader and the FLOP count read."""
         return [m for m in self.net if isinstance(m, nn.Linear)]
 
-    def forward(self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Return ``(velocity, log_sigma)``; ``t`` is [B, 1]; log_sigma is None without a sigma head."""
-        out = run_mlp(self.linear_layers(), torch.cat([obs, u, time_features(t, self.frequencies)], dim=-1))
+    def forward(
+        self, obs: torch.Tensor, u: torch.Tensor, t: torch.Tensor | float
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Return ``(velocity, log_sigma)``; log_sigma is None without a sigma head.
+
+        ``t`` is [B, 1], or one float time for every row: the sampler's grid times, whose
+        features are computed once and kept (4 ops less per evaluation, ~50 per update).
+        """
+        if isinstance(t, float):
+            features = self._grid_time_features(t, u).expand(u.shape[0], -1)
+        else:
+            features = time_features(t, self.frequencies)
+        out = run_mlp(self.linear_layers(), torch.cat([obs, u, features], dim=-1))
         if not self.sigma_head:
             return out, None
         # Contiguous halves: elementwise ops on the strided [B, A] views of ``out`` take
@@ -149,6 +159,18 @@ class FlowActor(nn.Module):
         velocity, raw = (half.contiguous() for half in out.split(self.act_dim, dim=-1))
         log_sigma = LOG_SIGMA_MIN + 0.5 * (LOG_SIGMA_MAX - LOG_SIGMA_MIN) * (torch.tanh(raw) + 1.0)
         return velocity, log_sigma
+
+    def _grid_time_features(self, t: float, like: torch.Tensor) -> torch.Tensor:
+        """``time_features`` of one time as a [1, F] row, cached per (t, dtype, device)."""
+        cache = self.__dict__.setdefault("_time_feature_rows", {})
+        key = (t, like.dtype, like.device)
+        row = cache.get(key)
+        if row is None:
+            with torch.no_grad():
+                row = time_features(torch.full((1, 1), t, dtype=like.dtype, device=like.device), self.frequencies)
+            if len(cache) < 256:  # the grid times of a few step counts; never unbounded
+                cache[key] = row
+        return row
 
 
 class VelocityFields:
