@@ -99,6 +99,32 @@ def test_bf16_twins_take_fp32_give_fp32_and_stay_close_to_the_masters():
     assert torch.allclose(q, critic(obs, u), atol=0.05)
 
 
+def test_bf16_gradients_reach_the_masters_as_fp32_overwritten_not_accumulated():
+    from training.networks import FlowActor
+    from training.precision import Bf16Copy
+
+    actor = FlowActor(3, 2, (16, 16))
+    twin = Bf16Copy(actor)
+    obs, u = torch.randn(5, 3), torch.randn(5, 2)
+    grads = []
+    for _ in range(2):
+        velocity, log_sigma = twin(obs, u, 0.5)
+        velocity.sum().backward()
+        expected = [w.grad.float() for w in twin.working]
+        twin.grads_to_masters()
+        assert all(w.grad is None for w in twin.working)
+        for master, grad in zip(twin.masters, expected):
+            assert master.grad.dtype == torch.float32 and torch.equal(master.grad, grad)
+        grads.append([m.grad.clone() for m in twin.masters])
+    assert all(torch.equal(a, b) for a, b in zip(*grads))  # the same loss twice: not summed
+    # A parameter that got no gradient this time leaves its master's at None (Adam skips it).
+    velocity, _ = twin(obs, u, 0.5)
+    velocity.sum().backward()
+    twin.working[0].grad = None
+    twin.grads_to_masters()
+    assert twin.masters[0].grad is None and twin.masters[1].grad is not None
+
+
 def test_precision_auto_follows_the_hardware(monkeypatch):
     from training import precision
 

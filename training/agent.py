@@ -205,7 +205,7 @@ class TRFPAgent:
 
         # Critics (line 7) and their targets (line 8).
         critic_loss, metrics = losses.critic_loss(compute.critic, batch.obs, batch.action, target)
-        self.critic_opt.zero_grad(set_to_none=True)
+        self._zero_grad(self.critic_opt, compute.critic)
         critic_loss.backward()
         self._step(self.critic_opt, compute.critic)
         with torch.no_grad():
@@ -218,9 +218,9 @@ class TRFPAgent:
         # v_sde alone and L_fm trains v_ode alone, each through its own optimizer.
         total, log_prob, actor_metrics = self.actor_loss(batch.obs, u0, u_cut)
         metrics.update(actor_metrics)
-        self.actor_opt.zero_grad(set_to_none=True)
+        self._zero_grad(self.actor_opt, compute.fields.sde)
         if self.ode_opt is not None:
-            self.ode_opt.zero_grad(set_to_none=True)
+            self._zero_grad(self.ode_opt, compute.fields.ode)
         total.backward()
         self._step(self.actor_opt, compute.fields.sde)
         if self.ode_opt is not None:
@@ -235,6 +235,13 @@ class TRFPAgent:
 
         metrics.update({"train/alpha": self.alpha.detach(), "train/log_prob": log_prob.detach().mean()})
         return metrics
+
+    @staticmethod
+    def _zero_grad(optimizer: torch.optim.Optimizer, network) -> None:
+        """Clear the gradients a backward will accumulate into: the fp32 parameters'; a
+        bf16 twin's are cleared by ``grads_to_masters``, which overwrites the masters'."""
+        if not isinstance(network, Bf16Copy):
+            optimizer.zero_grad(set_to_none=True)
 
     def _step(self, optimizer: torch.optim.Optimizer, network) -> None:
         """An optimizer step on the fp32 masters; with bf16 compute, the working copies'

@@ -74,11 +74,19 @@ class Bf16Copy:
         return self.twin(*args, **kwargs)
 
     def grads_to_masters(self) -> None:
-        """Move the working copies' gradients to the masters (as fp32)."""
+        """Move the working copies' gradients to the masters (as fp32), in one foreach
+        copy into the masters' gradient buffers once they exist; a parameter that got no
+        gradient leaves its master's at None, so Adam skips it as it would in fp32."""
+        pairs = [(m, w) for m, w in zip(self.masters, self.working) if w.grad is not None]
         for master, working in zip(self.masters, self.working):
-            if working.grad is not None:
-                master.grad = working.grad.float()
-                working.grad = None
+            if working.grad is None:
+                master.grad = None
+            elif master.grad is None:
+                master.grad = torch.empty_like(master)
+        if pairs:
+            torch._foreach_copy_([m.grad for m, _ in pairs], [w.grad for _, w in pairs])
+        for working in self.working:
+            working.grad = None
 
     @torch.no_grad()
     def refresh(self) -> None:
