@@ -73,3 +73,37 @@ def test_without_the_kernel_one_line_says_so_and_mish_still_works():
     assert float(proc.stdout) < 1e-5
     lines = [line for line in proc.stderr.splitlines() if "Mish kernel" in line]
     assert len(lines) == 1 and "TRFP_NO_KERNELS" in lines[0], proc.stderr
+
+
+def test_a_lock_left_by_a_killed_build_does_not_hang_the_next_load(tmp_path, monkeypatch):
+    # torch waits for its build lock file to go away; a build killed midway leaves it
+    # behind. The loader clears it under its own OS lock, which no dead process holds.
+    import torch.utils.cpp_extension as cpp_extension
+
+    import training.kernels as kernels
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    folder = kernels.build_directory(kernels.SOURCE.read_text())
+    assert folder.parent == tmp_path and folder.name.startswith("trfp_mish_")
+    folder.mkdir()
+    (folder / "lock").write_text("")  # what a killed build leaves
+    seen = {}
+
+    def fake_load_inline(name, **kwargs):
+        seen["lock_left"] = (folder / "lock").exists()
+        seen["build_directory"] = kwargs["build_directory"]
+        return "built"
+
+    monkeypatch.setattr(cpp_extension, "load_inline", fake_load_inline)
+    monkeypatch.setattr(kernels, "_built", {})
+    monkeypatch.setattr(kernels.shutil, "which", lambda _: "/usr/bin/c++")
+    monkeypatch.delenv("TRFP_NO_KERNELS", raising=False)
+    assert kernels.compiled_mish() == "built"
+    assert seen == {"lock_left": False, "build_directory": str(folder)}
+
+
+def test_each_version_of_the_source_builds_in_its_own_folder():
+    from training.kernels import build_directory
+
+    assert build_directory("a") != build_directory("b")
+    assert build_directory("a") == build_directory("a")

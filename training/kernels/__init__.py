@@ -3,18 +3,55 @@ extension loader (needs a C++ compiler and ninja; built once per machine and cac
 
 Where the build cannot happen, one line says so on stderr and Mish runs in eager PyTorch
 (correct, slower): nothing else depends on the kernels. ``TRFP_NO_KERNELS=1`` skips them.
+
+Each version of the source builds in its own folder (named by its hash) under torch's
+extension cache (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), so two
+checkouts with different kernels do not rebuild each other's. A build killed midway (Ctrl-C,
+SIGKILL) leaves torch's ``lock`` file behind, on which every later load would wait forever;
+builds here take an OS file lock first (released when its process dies, however it dies),
+so a ``lock`` file found while holding it is stale and is removed.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import os
 import shutil
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
 SOURCE = Path(__file__).resolve().parent / "mish.cpp"
+CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"]
 _built: dict[str, ModuleType | None] = {}
+
+
+def build_directory(source: str) -> Path:
+    """Where this version of the kernel source (and its flags) is built."""
+    digest = hashlib.sha256((source + " ".join(CFLAGS)).encode()).hexdigest()[:16]
+    root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
+    return root / f"trfp_mish_{digest}"
+
+
+@contextlib.contextmanager
+def exclusive_build(folder: Path) -> Iterator[None]:
+    """Hold an OS lock on ``folder``'s build, and clear torch's lock file if a dead build
+    left one (no live build can hold it while this lock is ours)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: torch's own lock only
+        yield
+        return
+    with open(folder.with_name(folder.name + ".flock"), "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        (folder / "lock").unlink(missing_ok=True)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def compiled_mish() -> ModuleType | None:
@@ -33,13 +70,17 @@ def compiled_mish() -> ModuleType | None:
         try:
             from torch.utils.cpp_extension import load_inline
 
-            module = load_inline(
-                "trfp_mish",
-                cpp_sources=[SOURCE.read_text()],
-                functions=["mish_forward", "mish_backward"],
-                extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"],
-                extra_ldflags=["-fopenmp"],
-            )
+            source = SOURCE.read_text()
+            folder = build_directory(source)
+            with exclusive_build(folder):
+                module = load_inline(
+                    "trfp_mish",
+                    cpp_sources=[source],
+                    functions=["mish_forward", "mish_backward"],
+                    extra_cflags=CFLAGS,
+                    extra_ldflags=["-fopenmp"],
+                    build_directory=str(folder),
+                )
         except Exception as exc:  # a missing ninja, a failed build: fall back, do not stop the run
             reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''}"
     if module is None:
