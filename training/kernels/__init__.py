@@ -29,8 +29,11 @@ _built: dict[str, ModuleType | None] = {}
 
 
 def build_directory(source: str) -> Path:
-    """Where this version of the kernel source (and its flags) is built."""
-    digest = hashlib.sha256((source + " ".join(CFLAGS)).encode()).hexdigest()[:16]
+    """Where this version of the kernel source is built (its flags, Python and torch too)."""
+    import torch
+
+    build = [source, *CFLAGS, sys.version.split()[0], torch.__version__]
+    digest = hashlib.sha256("\n".join(build).encode()).hexdigest()[:16]
     root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
     return root / f"trfp_mish_{digest}"
 
