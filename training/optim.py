@@ -2,11 +2,11 @@
 Python bookkeeping.
 
 An update takes three optimizer steps (critic, actor, alpha; four with a separate
-v_ode). ``torch.optim.Adam.step`` spends ~0.25 ms per call in Python around the fused
-kernel on this machine (grouping tensors by device and dtype, hooks, state checks)
-against ~0.15 ms in the kernel for a 3x256 actor, so ``adam_step`` makes the same kernel
-call on the optimizer's own state: same update, same rounding, and the state dict is
-torch's own, so checkpoints load either way.
+v_ode), and ``torch.optim.Adam.step`` spends Python time around the fused kernel in each
+(grouping tensors by device and dtype, hooks, state checks). ``adam_step`` makes the same
+kernel call on the optimizer's own state: same update, same rounding, and the state dict
+is torch's own, so checkpoints load either way. Measured on a one-thread bf16 Hopper-v5
+update: 21.24 -> 20.58 ms (docs/throughput.md).
 """
 
 from __future__ import annotations
