@@ -229,7 +229,7 @@ class TRFPAgent:
         # Temperature (line 12).
         alpha_loss, alpha_metrics = losses.alpha_loss(self.log_alpha, log_prob, self.target_entropy)
         metrics.update(alpha_metrics)
-        self.alpha_opt.zero_grad(set_to_none=True)
+        self.log_alpha.grad = None  # alpha_opt.zero_grad() costs ~90 us of Python for one scalar
         alpha_loss.backward()
         adam_step(self.alpha_opt)
 
