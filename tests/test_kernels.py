@@ -53,7 +53,12 @@ def test_the_mish_of_the_networks_uses_it_and_autograd_agrees(kernel):
     assert torch.autograd.gradcheck(lambda v: mish(v.float()).double(), (x.double(),), eps=1e-3, atol=1e-3)
     y = mish(x)
     y.sum().backward()
-    assert y.grad_fn.__class__.__name__.startswith("_CompiledMish")
+    assert "MishFunction" in y.grad_fn.name()  # the kernel's C++ autograd node
+    reference = x.detach().clone().requires_grad_(True)
+    reference_mish(reference).sum().backward()
+    assert torch.allclose(x.grad, reference.grad, rtol=2e-6, atol=2e-6)
+    with torch.no_grad():
+        assert mish(x).grad_fn is None  # no graph without gradients
 
 
 def test_without_the_kernel_one_line_says_so_and_mish_still_works():

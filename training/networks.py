@@ -45,27 +45,13 @@ def _mish_no_grad(x: torch.Tensor) -> torch.Tensor:
     return n.div_(n + 2.0).mul_(x)
 
 
-class _CompiledMishFunction(torch.autograd.Function):
-    """Mish through the compiled kernel (training.kernels): one pass forward and one
-    backward in fp32 registers, against 3 and 6 eager passes (more in bf16)."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        ctx.save_for_backward(x)
-        return compiled_mish().mish_forward(x)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        (x,) = ctx.saved_tensors
-        return compiled_mish().mish_backward(x, grad)
-
-
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish activation, x * tanh(softplus(x)): the compiled kernel on CPU where it could
-    be built, else the cheapest eager path (no graph when no gradient is needed)."""
+    be built (one pass forward and one backward in fp32 registers, as a C++ autograd
+    function), else the cheapest eager path (no graph when no gradient is needed)."""
     if x.device.type == "cpu" and compiled_mish() is not None:
         if torch.is_grad_enabled() and x.requires_grad:
-            return _CompiledMishFunction.apply(x)
+            return compiled_mish().mish_autograd(x)
         return compiled_mish().mish_forward(x)
     if torch.is_grad_enabled() and x.requires_grad:
         return _MishFunction.apply(x)

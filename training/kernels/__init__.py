@@ -58,8 +58,9 @@ def exclusive_build(folder: Path) -> Iterator[None]:
 
 
 def compiled_mish() -> ModuleType | None:
-    """The compiled Mish (``mish_forward(x)``, ``mish_backward(x, grad)``, fp32 or bf16
-    CPU tensors), or None where it cannot be built."""
+    """The compiled Mish (``mish_forward(x)``, ``mish_backward(x, grad)``, and
+    ``mish_autograd(x)``, the two as a C++ autograd function; fp32, bf16 or fp64 CPU
+    tensors), or None where it cannot be built."""
     if "mish" in _built:
         return _built["mish"]
     module = None
@@ -79,7 +80,7 @@ def compiled_mish() -> ModuleType | None:
                 module = load_inline(
                     "trfp_mish",
                     cpp_sources=[source],
-                    functions=["mish_forward", "mish_backward"],
+                    functions=["mish_forward", "mish_backward", "mish_autograd"],
                     extra_cflags=CFLAGS,
                     extra_ldflags=["-fopenmp"],
                     build_directory=str(folder),

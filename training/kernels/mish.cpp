@@ -137,3 +137,21 @@ torch::Tensor mish_backward(torch::Tensor x, torch::Tensor grad) {
   }
   return out;
 }
+
+namespace {
+// Mish as a C++ autograd function: the update calls it ~24 times forward and ~24 times
+// backward, and a Python torch.autograd.Function costs Python time on both sides.
+struct MishFunction : public torch::autograd::Function<MishFunction> {
+  static torch::Tensor forward(torch::autograd::AutogradContext* ctx, torch::Tensor x) {
+    ctx->save_for_backward({x});
+    return ::mish_forward(x);
+  }
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    auto x = ctx->get_saved_variables()[0];
+    return {::mish_backward(x, grads[0])};  // qualified: ADL also finds at::mish_backward
+  }
+};
+}  // namespace
+
+torch::Tensor mish_autograd(torch::Tensor x) { return MishFunction::apply(x); }
