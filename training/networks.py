@@ -49,10 +49,9 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish activation, x * tanh(softplus(x)): the compiled kernel on CPU where it could
     be built (one pass forward and one backward in fp32 registers, as a C++ autograd
     function), else the cheapest eager path (no graph when no gradient is needed)."""
-    if x.device.type == "cpu" and compiled_mish() is not None:
-        if torch.is_grad_enabled() and x.requires_grad:
-            return compiled_mish().mish_autograd(x)
-        return compiled_mish().mish_forward(x)
+    kernel = compiled_mish() if x.device.type == "cpu" else None
+    if kernel is not None:
+        return kernel.mish_autograd(x)  # records no graph where no gradient is needed
     if torch.is_grad_enabled() and x.requires_grad:
         return _MishFunction.apply(x)
     return _mish_no_grad(x)
@@ -119,6 +118,7 @@ class FlowActor(nn.Module):
         out_dim = 2 * act_dim if sigma_head else act_dim
         self.net = mlp(actor_input_dim(obs_dim, act_dim), hidden, out_dim)
         self.register_buffer("frequencies", torch.tensor(TIME_FREQUENCIES), persistent=False)
+        self._time_feature_rows: dict[tuple, torch.Tensor] = {}  # _grid_time_features' cache
 
     def linear_layers(self) -> list[nn.Linear]:
         """The affine layers in order (Mish between them, none after the last): the layout
@@ -148,7 +148,7 @@ class FlowActor(nn.Module):
 
     def _grid_time_features(self, t: float, like: torch.Tensor) -> torch.Tensor:
         """``time_features`` of one time as a [1, F] row, cached per (t, dtype, device)."""
-        cache = self.__dict__.setdefault("_time_feature_rows", {})
+        cache = self._time_feature_rows
         key = (t, like.dtype, like.device)
         row = cache.get(key)
         if row is None:

@@ -32,24 +32,28 @@ def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
         group["fused"], group["foreach"] = fused, foreach
 
 
-def _direct_call_applies(optimizer: torch.optim.Optimizer) -> bool:
-    """Whether ``adam_step`` may call the fused kernel itself: a fused CPU Adam with
-    float hyperparameters, no AMSGrad/maximize/weight decay and state for every parameter
-    that has a gradient (the first step, which creates the state, goes through torch)."""
-    if not isinstance(optimizer, torch.optim.Adam):
-        return False
+def _direct_groups(optimizer: torch.optim.Optimizer) -> list[tuple[dict, list, list]] | None:
+    """Each param group's ``(group, params with a gradient, their states)`` when
+    ``adam_step`` may call the fused kernel itself: a fused CPU Adam with float
+    hyperparameters, no AMSGrad/maximize/weight decay, one dtype per group and state for
+    every parameter with a gradient (the first step, which creates it, goes through
+    torch); else None."""
+    if not isinstance(optimizer, torch.optim.Adam) or _has_step_hooks(optimizer):
+        return None
+    groups = []
     for group in optimizer.param_groups:
         if not group.get("fused") or group["amsgrad"] or group["maximize"] or group["weight_decay"]:
-            return False
+            return None
         if group.get("decoupled_weight_decay") or any(isinstance(group[k], torch.Tensor) for k in ("lr", "betas")):
-            return False
-        with_grad = [p for p in group["params"] if p.grad is not None]
-        if len({p.dtype for p in with_grad}) > 1:
-            return False
-        for p in with_grad:
-            if p.device.type != "cpu" or "exp_avg" not in optimizer.state[p]:
-                return False
-    return True
+            return None
+        params = [p for p in group["params"] if p.grad is not None]
+        states = [optimizer.state.get(p, {}) for p in params]
+        if len({p.dtype for p in params}) > 1 or any(p.device.type != "cpu" for p in params):
+            return None
+        if any("exp_avg" not in state for state in states):
+            return None
+        groups.append((group, params, states))
+    return groups
 
 
 def _has_step_hooks(optimizer: torch.optim.Optimizer) -> bool:
@@ -70,14 +74,13 @@ def adam_step(optimizer: torch.optim.Optimizer) -> None:
     """``optimizer.step()``: for a fused CPU Adam past its first step, the fused kernel
     called directly on the optimizer's state (what torch's fused path runs, Python
     bookkeeping aside); otherwise ``optimizer.step()`` itself."""
-    if _has_step_hooks(optimizer) or not _direct_call_applies(optimizer):
+    groups = _direct_groups(optimizer)
+    if groups is None:
         optimizer.step()
         return
-    for group in optimizer.param_groups:
-        params = [p for p in group["params"] if p.grad is not None]
+    for group, params, states in groups:
         if not params:
             continue
-        states = [optimizer.state[p] for p in params]
         steps = [s["step"] for s in states]
         beta1, beta2 = group["betas"]
         torch._foreach_add_(steps, 1)

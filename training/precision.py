@@ -77,16 +77,18 @@ class Bf16Copy:
         """Move the working copies' gradients to the masters (as fp32), in one foreach
         copy into the masters' gradient buffers once they exist; a parameter that got no
         gradient leaves its master's at None, so Adam skips it as it would in fp32."""
-        pairs = [(m, w) for m, w in zip(self.masters, self.working) if w.grad is not None]
+        targets, grads = [], []
         for master, working in zip(self.masters, self.working):
             if working.grad is None:
                 master.grad = None
-            elif master.grad is None:
+                continue
+            if master.grad is None:
                 master.grad = torch.empty_like(master)
-        if pairs:
-            torch._foreach_copy_([m.grad for m, _ in pairs], [w.grad for _, w in pairs])
-        for working in self.working:
+            targets.append(master.grad)
+            grads.append(working.grad)
             working.grad = None
+        if grads:
+            torch._foreach_copy_(targets, grads)
 
     @torch.no_grad()
     def refresh(self) -> None:
