@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import REPO
-from training.kernels import compiled_mish
+from training.kernels import compiled_kernels
 
 
 def reference_mish(x: torch.Tensor) -> torch.Tensor:
@@ -19,7 +19,7 @@ def reference_mish(x: torch.Tensor) -> torch.Tensor:
 
 @pytest.fixture(scope="module")
 def kernel():
-    module = compiled_mish()
+    module = compiled_kernels()
     if module is None:
         pytest.skip("the Mish kernel cannot be built here (no C++ compiler or ninja)")
     return module
@@ -61,6 +61,45 @@ def test_the_mish_of_the_networks_uses_it_and_autograd_agrees(kernel):
         assert mish(x).grad_fn is None  # no graph without gradients
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_compiled_layer_stacks_equal_the_python_ones(kernel, monkeypatch, precision):
+    # mlp_forward and twin_forward run the networks' own ops in C++: outputs and gradients
+    # must be bit-equal to the Python loop's, detach included (no critic weight gradient).
+    import training.networks as networks
+    from training.precision import Bf16Copy
+
+    torch.manual_seed(0)
+    actor, critic = networks.FlowActor(11, 3, (32, 32)), networks.TwinCritic(11, 3, (32, 32))
+    if precision == "bf16":
+        actor, critic = Bf16Copy(actor), Bf16Copy(critic)
+    obs, u, t = torch.randn(16, 11), torch.randn(16, 3, requires_grad=True), torch.rand(16, 1)
+
+    def run():
+        u.grad = None
+        for p in [*actor.twin.parameters(), *critic.twin.parameters()] if precision == "bf16" else []:
+            p.grad = None
+        if precision == "fp32":
+            actor.zero_grad(set_to_none=True)
+            critic.zero_grad(set_to_none=True)
+        velocity, log_sigma = actor(obs, u, t)
+        q = critic(obs, velocity)
+        q_const = critic(obs, torch.tanh(velocity), detach=True)
+        (q.sum() + q_const.sum() + log_sigma.sum()).backward()
+        nets = (actor.twin, critic.twin) if precision == "bf16" else (actor, critic)
+        grads = [p.grad.clone() for net in nets for p in net.parameters()]
+        return [velocity.detach(), log_sigma.detach(), q.detach(), q_const.detach(), u.grad.clone(), *grads]
+
+    compiled = run()
+    assert all(x.dtype == torch.float32 for x in compiled[:4])
+    # The Python loop, with the same compiled Mish between the layers.
+    monkeypatch.setattr(networks, "compiled_kernels", lambda: None)
+    monkeypatch.setattr(networks, "mish", kernel.mish_autograd)
+    python = run()
+    assert len(compiled) == len(python)
+    for a, b in zip(compiled, python):
+        assert torch.equal(a, b)
+
+
 def test_without_the_kernel_one_line_says_so_and_mish_still_works():
     script = (
         "import torch; from training.networks import mish; x = torch.linspace(-5, 5, 11); "
@@ -76,7 +115,7 @@ def test_without_the_kernel_one_line_says_so_and_mish_still_works():
     )
     assert proc.returncode == 0, proc.stderr
     assert float(proc.stdout) < 1e-5
-    lines = [line for line in proc.stderr.splitlines() if "Mish kernel" in line]
+    lines = [line for line in proc.stderr.splitlines() if "compiled kernels" in line]
     assert len(lines) == 1 and "TRFP_NO_KERNELS" in lines[0], proc.stderr
 
 
@@ -88,8 +127,8 @@ def test_a_lock_left_by_a_killed_build_does_not_hang_the_next_load(tmp_path, mon
     import training.kernels as kernels
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
-    folder = kernels.build_directory(kernels.SOURCE.read_text())
-    assert folder.parent == tmp_path and folder.name.startswith("trfp_mish_")
+    folder = kernels.build_directory("\n".join(p.read_text() for p in kernels.SOURCES))
+    assert folder.parent == tmp_path and folder.name.startswith("trfp_kernels_")
     folder.mkdir()
     (folder / "lock").write_text("")  # what a killed build leaves
     seen = {}
@@ -103,7 +142,7 @@ def test_a_lock_left_by_a_killed_build_does_not_hang_the_next_load(tmp_path, mon
     monkeypatch.setattr(kernels, "_built", {})
     monkeypatch.setattr(kernels.shutil, "which", lambda _: "/usr/bin/c++")
     monkeypatch.delenv("TRFP_NO_KERNELS", raising=False)
-    assert kernels.compiled_mish() == "built"
+    assert kernels.compiled_kernels() == "built"
     assert seen == {"lock_left": False, "build_directory": str(folder)}
 
 

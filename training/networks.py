@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.kernels import compiled_mish
+from training.kernels import compiled_kernels
 
 # Log-sigma of the stochastic tail is squashed smoothly into this range (SAC-family code).
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = -5.0, 2.0
@@ -49,7 +49,7 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish activation, x * tanh(softplus(x)): the compiled kernel on CPU where it could
     be built (one pass forward and one backward in fp32 registers, as a C++ autograd
     function), else the cheapest eager path (no graph when no gradient is needed)."""
-    kernel = compiled_mish() if x.device.type == "cpu" else None
+    kernel = compiled_kernels() if x.device.type == "cpu" else None
     if kernel is not None:
         return kernel.mish_autograd(x)  # records no graph where no gradient is needed
     if torch.is_grad_enabled() and x.requires_grad:
@@ -78,7 +78,11 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
 def run_mlp(layers: list[nn.Linear], x: torch.Tensor) -> torch.Tensor:
     """Linear layers with Mish between them; the input is cast to the weights' dtype and
     the output comes back as fp32 (bf16 weights under ``--precision bf16``: the whole
-    network in bf16, the time features, computed before, in fp32)."""
+    network in bf16, the time features, computed before, in fp32). On CPU, one call of the
+    compiled ``mlp_forward`` where it is built (the same ops without the Python between)."""
+    kernels = compiled_kernels() if x.device.type == "cpu" else None
+    if kernels is not None:
+        return kernels.mlp_forward(x, [layer.weight for layer in layers], [layer.bias for layer in layers])
     x = x.to(layers[0].weight.dtype)
     last = len(layers) - 1
     for i, layer in enumerate(layers):
@@ -203,8 +207,12 @@ class TwinCritic(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """Q-values [2, B]; ``detach`` uses the weights as constants (actor loss)."""
+        x = torch.cat([obs, action], dim=-1)
+        kernels = compiled_kernels() if x.device.type == "cpu" else None
+        if kernels is not None:  # the same ops as below in one compiled call
+            return kernels.twin_forward(x, list(self.weights), list(self.biases), detach)
         # In the weights' dtype (bf16 under --precision bf16), the output back in fp32.
-        x = torch.cat([obs, action], dim=-1).to(self.weights[0].dtype).unsqueeze(0).expand(2, -1, -1)
+        x = x.to(self.weights[0].dtype).unsqueeze(0).expand(2, -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             if detach:

@@ -1,8 +1,11 @@
-"""Small compiled kernels for the update (Mish, fp32 and bf16), built on first use with torch's C++
-extension loader (needs a C++ compiler and ninja; built once per machine and cached).
+"""Small compiled kernels for the update, built on first use with torch's C++ extension
+loader (needs a C++ compiler and ninja; built once per machine and cached): Mish forward
+and backward for fp32 and bf16 (``mish.cpp``), and the networks' layer stacks as one call
+each (``layers.cpp``).
 
-Where the build cannot happen, one line says so on stderr and Mish runs in eager PyTorch
-(correct, slower): nothing else depends on the kernels. ``TRFP_NO_KERNELS=1`` skips them.
+Where the build cannot happen, one line says so on stderr and the networks run in eager
+PyTorch (correct, slower): nothing else depends on the kernels. ``TRFP_NO_KERNELS=1``
+skips them.
 
 Each version of the source builds in its own folder (named by its hash) under torch's
 extension cache (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``), so two
@@ -23,7 +26,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
-SOURCE = Path(__file__).resolve().parent / "mish.cpp"
+# One extension from these sources, in this order (layers.cpp calls mish.cpp's mish_autograd).
+SOURCES = tuple(Path(__file__).resolve().parent / name for name in ("mish.cpp", "layers.cpp"))
+FUNCTIONS = ["mish_forward", "mish_backward", "mish_autograd", "mlp_forward", "twin_forward"]
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"]
 _built: dict[str, ModuleType | None] = {}
 
@@ -35,7 +40,7 @@ def build_directory(source: str) -> Path:
     build = [source, *CFLAGS, sys.version.split()[0], torch.__version__]
     digest = hashlib.sha256("\n".join(build).encode()).hexdigest()[:16]
     root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
-    return root / f"trfp_mish_{digest}"
+    return root / f"trfp_kernels_{digest}"
 
 
 @contextlib.contextmanager
@@ -57,12 +62,13 @@ def exclusive_build(folder: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def compiled_mish() -> ModuleType | None:
-    """The compiled Mish (``mish_forward(x)``, ``mish_backward(x, grad)``, and
-    ``mish_autograd(x)``, the two as a C++ autograd function; fp32, bf16 or fp64 CPU
-    tensors), or None where it cannot be built."""
-    if "mish" in _built:
-        return _built["mish"]
+def compiled_kernels() -> ModuleType | None:
+    """The compiled kernels, or None where they cannot be built: ``mish_forward(x)``,
+    ``mish_backward(x, grad)`` and ``mish_autograd(x)`` (the two as a C++ autograd
+    function; fp32, bf16 or fp64 CPU tensors), ``mlp_forward(x, weights, biases)`` and
+    ``twin_forward(x, weights, biases, detach)`` (``training.networks``' layer stacks)."""
+    if "kernels" in _built:
+        return _built["kernels"]
     module = None
     compiler = os.environ.get("CXX", "c++")
     if os.environ.get("TRFP_NO_KERNELS"):
@@ -74,13 +80,13 @@ def compiled_mish() -> ModuleType | None:
         try:
             from torch.utils.cpp_extension import load_inline
 
-            source = SOURCE.read_text()
+            source = "\n".join(path.read_text() for path in SOURCES)
             folder = build_directory(source)
             with exclusive_build(folder):
                 module = load_inline(
-                    "trfp_mish",
+                    "trfp_kernels",
                     cpp_sources=[source],
-                    functions=["mish_forward", "mish_backward", "mish_autograd"],
+                    functions=FUNCTIONS,
                     extra_cflags=CFLAGS,
                     extra_ldflags=["-fopenmp"],
                     build_directory=str(folder),
@@ -88,6 +94,7 @@ def compiled_mish() -> ModuleType | None:
         except Exception as exc:  # a missing ninja, a failed build: fall back, do not stop the run
             reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''}"
     if module is None:
-        print(f"trfp: the Mish kernel is not built ({reason}); Mish runs in eager PyTorch", file=sys.stderr)
-    _built["mish"] = module
+        message = f"trfp: the compiled kernels are not built ({reason}); Mish and the networks run in eager PyTorch"
+        print(message, file=sys.stderr)
+    _built["kernels"] = module
     return module
