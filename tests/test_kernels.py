@@ -100,9 +100,11 @@ def test_the_compiled_layer_stacks_equal_the_python_ones(kernel, monkeypatch, pr
         assert torch.equal(a, b)
 
 
-def test_without_the_kernel_one_line_says_so_and_mish_still_works():
+def test_without_the_kernels_one_line_says_so_and_the_networks_still_work():
     script = (
-        "import torch; from training.networks import mish; x = torch.linspace(-5, 5, 11); "
+        "import torch; from training.networks import FlowActor, TwinCritic, mish; x = torch.linspace(-5, 5, 11); "
+        "v, s = FlowActor(4, 2, (8,))(torch.zeros(3, 4), torch.zeros(3, 2), 0.5); "
+        "assert v.shape == s.shape == (3, 2) and TwinCritic(4, 2, (8,))(torch.zeros(3, 4), v).shape == (2, 3); "
         "print(float((mish(x) - x * torch.tanh(torch.nn.functional.softplus(x))).abs().max()))"
     )
     proc = subprocess.run(
