@@ -45,11 +45,16 @@ def _mish_no_grad(x: torch.Tensor) -> torch.Tensor:
     return n.div_(n + 2.0).mul_(x)
 
 
+def _kernels_for(x: torch.Tensor):
+    """The compiled kernels for ``x`` (CPU tensors only), or None."""
+    return compiled_kernels() if x.device.type == "cpu" else None
+
+
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish activation, x * tanh(softplus(x)): the compiled kernel on CPU where it could
     be built (one pass forward and one backward in fp32 registers, as a C++ autograd
     function), else the cheapest eager path (no graph when no gradient is needed)."""
-    kernel = compiled_kernels() if x.device.type == "cpu" else None
+    kernel = _kernels_for(x)
     if kernel is not None:
         return kernel.mish_autograd(x)  # records no graph where no gradient is needed
     if torch.is_grad_enabled() and x.requires_grad:
@@ -80,7 +85,7 @@ def run_mlp(layers: list[nn.Linear], x: torch.Tensor) -> torch.Tensor:
     the output comes back as fp32 (bf16 weights under ``--precision bf16``: the whole
     network in bf16, the time features, computed before, in fp32). On CPU, one call of the
     compiled ``mlp_forward`` where it is built (the same ops without the Python between)."""
-    kernels = compiled_kernels() if x.device.type == "cpu" else None
+    kernels = _kernels_for(x)
     if kernels is not None:
         return kernels.mlp_forward(x, [layer.weight for layer in layers], [layer.bias for layer in layers])
     x = x.to(layers[0].weight.dtype)
@@ -208,7 +213,7 @@ class TwinCritic(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """Q-values [2, B]; ``detach`` uses the weights as constants (actor loss)."""
         x = torch.cat([obs, action], dim=-1)
-        kernels = compiled_kernels() if x.device.type == "cpu" else None
+        kernels = _kernels_for(x)
         if kernels is not None:  # the same ops as below in one compiled call
             return kernels.twin_forward(x, list(self.weights), list(self.biases), detach)
         # In the weights' dtype (bf16 under --precision bf16), the output back in fp32.
