@@ -153,3 +153,13 @@ def test_each_version_of_the_source_builds_in_its_own_folder():
 
     assert build_directory("a") != build_directory("b")
     assert build_directory("a") == build_directory("a")
+
+
+def test_each_environment_builds_in_its_own_folder(monkeypatch):
+    # torch's build files carry the environment's include paths: a folder shared by two
+    # virtual environments was rebuilt at every switch between them.
+    from training.kernels import build_directory
+
+    here = build_directory("a")
+    monkeypatch.setattr(sys, "prefix", "/some/other/venv")
+    assert build_directory("a") != here

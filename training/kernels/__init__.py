@@ -34,10 +34,12 @@ _built: dict[str, ModuleType | None] = {}
 
 
 def build_directory(source: str) -> Path:
-    """Where this version of the kernel source is built (its flags, Python and torch too)."""
+    """Where this version of the kernel source is built (its flags, Python, torch and the
+    environment too: torch's build files name the environment's include paths, so two
+    virtual environments sharing one folder rebuilt it in turn, ~30 s at every switch)."""
     import torch
 
-    build = [source, *CFLAGS, sys.version.split()[0], torch.__version__]
+    build = [source, *CFLAGS, sys.version.split()[0], torch.__version__, sys.prefix]
     digest = hashlib.sha256("\n".join(build).encode()).hexdigest()[:16]
     root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
     return root / f"trfp_kernels_{digest}"
