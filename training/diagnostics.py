@@ -64,17 +64,17 @@ def gradient_alignment(agent, batch: Batch) -> tuple[float, float]:
 
 
 @torch.no_grad()
-def action_log_densities(agent, obs: torch.Tensor) -> tuple[float, float]:
-    """Mean surrogate log-likelihood and Monte Carlo log-density of sampled actions.
+def action_log_density_samples(agent, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Per-action surrogate log-likelihood and Monte Carlo log-density, [S * MC_SAMPLES] each.
 
     ``obs`` is [S, D]; for each state, M mixture components (u0 and earlier tail noise)
     give the Gaussian of the last tail transition, and MC_SAMPLES fresh actions are
-    scored against the mixture.
+    scored against the mixture. None when the last tail transition is noise-free.
     """
     n_states, act_dim = obs.shape[0], agent.act_dim
     last = agent.tail_plan[-1]
     if not last.noisy:
-        return float("nan"), float("nan")
+        return None
 
     def last_transition(n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-sigma of the last tail transition, for n draws of the rest per state."""
@@ -101,7 +101,15 @@ def action_log_densities(agent, obs: torch.Tensor) -> tuple[float, float]:
     obs_rep = obs.repeat_interleave(MC_SAMPLES, dim=0)
     u0 = torch.randn(obs_rep.shape[0], act_dim, device=obs.device)
     _, surrogate, _, _ = agent._sample(obs_rep, integrate(agent.fields, obs_rep, u0, agent.prefix_plan), u0)
-    return float(surrogate.mean()), float(mc.mean())
+    return surrogate.flatten(), mc
+
+
+def action_log_densities(agent, obs: torch.Tensor) -> tuple[float, float]:
+    """Means of ``action_log_density_samples`` (NaN, NaN without a noisy last transition)."""
+    samples = action_log_density_samples(agent, obs)
+    if samples is None:
+        return float("nan"), float("nan")
+    return float(samples[0].mean()), float(samples[1].mean())
 
 
 def diagnostics(agent, batch: Batch) -> dict[str, float]:
