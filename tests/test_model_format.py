@@ -98,3 +98,49 @@ def test_shipped_models_are_valid_and_trained(folder):
     assert {"standard", "one_step"} <= set(card.eval)
     for name in ONNX_FILES:
         assert (folder / name).stat().st_size < 2_000_000
+
+
+def test_readme_table_of_shipped_models_is_what_their_cards_record():
+    from service.settings import Settings
+    from tests.conftest import REPO, run_module
+
+    default = Settings.model_fields["default_model"].default
+    models = sorted(str(p) for p in SHIPPED.iterdir() if p.is_dir())
+    table = run_module("training.plot", "--models", *models, "--default", default, check=True).stdout.strip()
+    assert table in (REPO / "README.md").read_text(), f"README's table is stale; print it with:\n{table}"
+
+
+def test_models_table_renders_each_recorded_evaluation(tmp_path):
+    from tests.conftest import run_module
+    from training.plot import models_table
+
+    walker = read_card(SHIPPED / "Walker2d-v5")
+    walker.eval["standard"] = walker.eval["standard"].model_copy(update={"full_length": 0.62, "episodes": 50})
+    walker.eval["one_step"] = walker.eval["one_step"].model_copy(update={"full_length": 0.5, "episodes": 50})
+    folder = tmp_path / "Walker2d-v5"
+    folder.mkdir()
+    (folder / CARD_FILE).write_text(walker.model_dump_json())
+    row = models_table([folder, SHIPPED / "MultiGoal-v0"], default="Walker2d-v5").splitlines()[2:]
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in row]
+    standard, one_step = walker.eval["standard"], walker.eval["one_step"]
+    assert cells[0] == [
+        "`Walker2d-v5` (default)",
+        f"{walker.training.env_steps:,}",
+        "50",
+        f"{standard.return_mean:.1f} +- {standard.return_std:.1f} (62% full length)",
+        f"{one_step.return_mean:.1f} +- {one_step.return_std:.1f} (50% full length)",
+        f"{walker.training.wall_time_s / 60:.1f} min",
+    ]
+    goals = read_card(SHIPPED / "MultiGoal-v0").eval["standard"].goals
+    assert cells[1][0] == "`MultiGoal-v0`" and cells[1][3].endswith(
+        "(goals " + " / ".join(str(goals[g]) for g in ("0", "1", "2", "3", "none")) + ")"
+    )
+    walker.eval.pop("one_step")
+    (folder / CARD_FILE).write_text(walker.model_dump_json())
+    for args, message in (
+        ([str(folder)], "records no one_step evaluation"),
+        ([str(tmp_path)], "no model.json"),
+        ([str(folder), "--table"], "--models prints the model table only"),
+    ):
+        bad = run_module("training.plot", "--models", *args)
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr

@@ -9,6 +9,11 @@ into one curve (mean, shaded one std); runs of several tasks give one figure per
 common evaluation of each group: mean and std over seeds of the seeds' mean returns, and
 each seed's value. ``--diagnostics`` prints each run's decoupled-prefix diagnostics
 (``diag/...``, logged with every evaluation) and alpha over training.
+
+    python -m training.plot --models MODEL [MODEL ...] [--default NAME]
+
+prints README's table of shipped models from their ``model.json`` cards (the
+evaluations ``training.evaluate --record`` wrote), so the table is never typed by hand.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model_format import ModelFolderError, read_card
 from training.config import CONFIG_FILE
 from training.metrics import METRICS_FILE, read_metrics
 from training.protocols import PROTOCOLS
@@ -188,10 +194,40 @@ def diagnostics_table(runs: list[Path], every: int = 0) -> str:
     return "\n".join(lines)
 
 
+def models_table(models: list[Path], default: str | None = None) -> str:
+    """Markdown table of shipped model folders: budget, both protocols' recorded returns
+    (with the share of episodes reaching the time limit, or MultiGoal-v0's goal visits),
+    episodes per protocol and training wall time, one row per folder in the order given."""
+    lines = [
+        "| model | env steps | episodes | standard (K=4, N=4) | one-step (K=1, N=4) | wall time |",
+        "|---|---|---|---|---|---|",
+    ]
+    for folder in models:
+        card = read_card(folder)
+        missing = [p for p in PROTOCOLS if p not in card.eval]
+        if missing:
+            raise ValueError(f"{folder}: model.json records no {' or '.join(missing)} evaluation")
+        cells = []
+        for result in (card.eval[p] for p in PROTOCOLS):
+            cell = f"{result.return_mean:.1f} +- {result.return_std:.1f}"
+            if result.goals is not None:  # MultiGoal-v0: episodes ending at goals 0-3, at none
+                cell += " (goals " + " / ".join(str(result.goals.get(g, 0)) for g in ("0", "1", "2", "3", "none")) + ")"
+            elif result.full_length is not None:
+                cell += f" ({100 * result.full_length:.0f}% full length)"
+            cells.append(cell)
+        episodes = " / ".join(sorted({str(card.eval[p].episodes) for p in PROTOCOLS}))
+        name = f"`{card.name}`" + (" (default)" if card.name == default else "")
+        wall = f"{card.training.wall_time_s / 60:.1f} min"
+        lines.append(f"| {name} | {card.training.env_steps:,} | {episodes} | {' | '.join(cells)} | {wall} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = argparse.ArgumentParser(prog="python -m training.plot", description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run folders or metrics.csv files")
+    parser.add_argument(
+        "runs", nargs="+", type=Path, help="run folders or metrics.csv files (model folders with --models)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="PNG file to write")
     parser.add_argument("--title", default=None, help="title prefix")
     parser.add_argument("--table", action="store_true", help="print the markdown summary of the last evaluation")
@@ -201,7 +237,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--every", type=int, default=0, metavar="STEPS", help="--diagnostics at multiples of STEPS only"
     )
+    parser.add_argument(
+        "--models", action="store_true", help="the folders are model folders: print the shipped-models table"
+    )
+    parser.add_argument("--default", default=None, metavar="NAME", help="--models: the model to mark (default)")
     args = parser.parse_args(argv)
+    if args.models:
+        if args.out is not None or args.table or args.diagnostics or args.every:
+            print(
+                "error: --models prints the model table only; give no --out, --table, --diagnostics or --every",
+                file=sys.stderr,
+            )
+            return 2
+        try:
+            print(models_table(args.runs, args.default))
+        except (ValueError, ModelFolderError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if args.out is None and not (args.table or args.diagnostics):
         print("error: give --out FIG.png, --table, --diagnostics, or several", file=sys.stderr)
         return 2
