@@ -123,6 +123,18 @@ class EvalResult(_Strict):
         return self
 
 
+class SnapshotInfo(_Strict):
+    """Why the trainer wrote this folder (a snapshot of a run in progress).
+
+    ``best_one_step``: the evaluation at ``step`` had the highest one-step return of the
+    run so far, on the run's fixed evaluation seeds; ``last``: the latest evaluation.
+    """
+
+    rule: Literal["best_one_step", "last"]
+    step: int
+    one_step_return_mean: float
+
+
 class TrainingInfo(_Strict):
     """Where the model came from."""
 
@@ -133,6 +145,9 @@ class TrainingInfo(_Strict):
     command: str
     wall_time_s: float
     config: dict
+    # Set in the run folder's best/ and last/ snapshots; None for a folder written by
+    # training.export.
+    snapshot: SnapshotInfo | None = None
 
 
 class ModelCard(_Strict):
@@ -243,7 +258,9 @@ def write_model_folder(dest: Path | str, card: ModelCard, onnx_bytes: dict[str, 
         card = card.model_copy(update={"files": hashes})
         (tmp / CARD_FILE).write_text(card.model_dump_json(indent=2) + "\n")
         os.chmod(tmp, 0o755)
-        if dest.exists():
+        if dest.exists() and _exchange(tmp, dest):
+            shutil.rmtree(tmp, ignore_errors=True)  # now the old folder
+        elif dest.exists():  # no atomic exchange here: a short window without dest
             old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
             os.replace(dest, old)
             os.replace(tmp, dest)
@@ -254,6 +271,21 @@ def write_model_folder(dest: Path | str, card: ModelCard, onnx_bytes: dict[str, 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return card
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``), so a
+    reader, or a kill mid-write, always finds a complete folder; False where unsupported."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
 
 
 @dataclass(frozen=True)

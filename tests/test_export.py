@@ -13,7 +13,7 @@ import torch
 from model_format import load_card, read_card, transport_plan
 from model_format.runtime import OnnxPolicy
 from tests.conftest import run_module
-from training.checkpoint import load_checkpoint, load_config, save_checkpoint
+from training.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
 from training.export import build_networks, export_run, parity_gap
 from training.flow import score_candidates
 from training.protocols import EVAL_SEED_OFFSET
@@ -21,7 +21,7 @@ from training.protocols import EVAL_SEED_OFFSET
 
 @pytest.fixture(scope="module")
 def torch_and_onnx(tiny_run, tiny_model):
-    actor, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run))
+    actor, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run)[0])
     return actor, critic, OnnxPolicy(tiny_model)
 
 
@@ -98,11 +98,11 @@ def test_default_size_model_is_well_under_two_megabytes(tmp_path):
 
 
 def test_unfinished_checkpoint_is_refused_unless_asked(tiny_run, tmp_path):
-    state = load_checkpoint(tiny_run)
+    state, manifest = load_checkpoint(tiny_run)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
-    save_checkpoint(run, dataclasses.replace(state, finished=False, step=200))
+    save_checkpoint(run, dataclasses.replace(state, finished=False, step=200), manifest)
     out = tmp_path / "models" / "m"
     proc = run_module("training.export", str(run), "--out", str(out))
     assert proc.returncode == 2 and "checkpoint is unfinished (step 200 of 400)" in proc.stderr
@@ -114,7 +114,7 @@ def test_unfinished_checkpoint_is_refused_unless_asked(tiny_run, tmp_path):
 def test_mismatched_config_is_refused(tiny_run, tmp_path):
     run = tmp_path / "run"
     run.mkdir()
-    save_checkpoint(run, load_checkpoint(tiny_run))
+    save_checkpoint(run, *load_checkpoint(tiny_run))
     config = (tiny_run / "config.json").read_text().replace('"gamma": 0.99', '"gamma": 0.9')
     (run / "config.json").write_text(config)
     proc = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
@@ -128,7 +128,8 @@ def test_missing_or_corrupt_checkpoint_is_refused(tiny_run, tmp_path, content):
     run.mkdir()
     (run / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
     if content is not None:
-        (run / "checkpoint.pt").write_bytes(content)
+        checkpoint_dir(run).mkdir()
+        (checkpoint_dir(run) / MANIFEST_FILE).write_bytes(content)
     proc = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert not (tmp_path / "m").exists()
@@ -225,8 +226,8 @@ def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
     """load_onnx_weights is the inverse of export: the loaded networks give the run's outputs."""
     from training.onnx_graphs import load_onnx_weights
 
-    fields, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run))
-    fresh, fresh_critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run))
+    fields, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run)[0])
+    fresh, fresh_critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run)[0])
     actor, fresh_actor = fields.sde, fresh.sde
     torch.manual_seed(1)
     for p in [*fresh_actor.parameters(), *fresh_critic.parameters()]:

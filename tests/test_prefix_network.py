@@ -176,7 +176,7 @@ def test_separate_run_logs_diagnostics_and_exports_a_prefix_graph(separate_run):
     for key in ("residual_t0", "residual_prefix_end", "one_step_gap", "surrogate_log_prob", "mc_log_prob"):
         assert math.isfinite(float(rows[-1][f"diag/{key}"])), key
     assert "diag/rl_fm_grad_ratio" not in rows[-1]  # shared-mode diagnostic only
-    assert "ode_actor" in load_checkpoint(run).agent
+    assert "ode_actor" in load_checkpoint(run)[0].agent
     card = read_card(model)
     assert card.sampler.prefix_network == "separate" and "prefix_actor.onnx" in card.files
 
@@ -202,7 +202,7 @@ def test_residual_profile_gives_each_field_at_the_prefix_times(separate_run, tin
 def test_log_density_spread_repeats_the_logged_draw(tiny_run):
     proc = run_module("tools.log_density_spread", str(tiny_run), "--draws", "4", check=True)
     cells = [c.strip() for c in proc.stdout.splitlines()[2].strip("|").split("|")]
-    assert cells[:3] == [tiny_run.name, f"{load_checkpoint(tiny_run).step:,}", "4"]
+    assert cells[:3] == [tiny_run.name, f"{load_checkpoint(tiny_run)[0].step:,}", "4"]
     for cell in cells[3:5]:  # "mean +- std (min, max)" of the draws
         mean, rest = cell.split(" +- ")
         std, lo, hi = (float(x) for x in rest.replace("(", "").replace(")", "").replace(",", "").split())
@@ -232,7 +232,7 @@ def test_separate_model_serves_what_pytorch_samples(separate_run, steps, determi
     run, model = separate_run
     from training.checkpoint import load_config
 
-    fields, critic = build_networks(load_config(run), load_checkpoint(run))
+    fields, critic = build_networks(load_config(run), load_checkpoint(run)[0])
     policy = OnnxPolicy(model)
     rng = np.random.default_rng(steps)
     obs = rng.standard_normal((6, policy.card.obs_dim)).astype(np.float32)

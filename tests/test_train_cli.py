@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import signal
-import subprocess
-import time
 
 import numpy as np
 import pytest
 import torch
 
 from envs import make_env, run_episodes
-from tests.conftest import PYTHON, REPO, TINY, run_module
+from tests.conftest import TINY, run_module
 from training.checkpoint import load_checkpoint
 from training.config import TrainConfig
 from training.metrics import read_metrics
@@ -22,14 +19,15 @@ VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # 
 
 
 def test_tiny_run_writes_a_complete_run_folder(tiny_run):
-    assert {"config.json", "metrics.csv", "checkpoint.pt", "tb"} <= {p.name for p in tiny_run.iterdir()}
+    assert {"config.json", "metrics.csv", "checkpoint", "best", "last", "tb"} <= {p.name for p in tiny_run.iterdir()}
     rows = read_metrics(tiny_run)
     assert [int(r["step"]) for r in rows] == [200, 400]
     assert float(rows[-1]["losses/critic"]) > 0 and rows[-1]["eval/standard_return_mean"]
     # MultiGoal-v0 has a time limit: each protocol logs the share of episodes reaching it.
     assert all(0 <= float(rows[-1][f"eval/{p}_full_length"]) <= 1 for p in ("standard", "one_step"))
-    state = load_checkpoint(tiny_run)
-    assert state.finished and state.step == 400 and state.buffer["size"] == 400
+    state, manifest = load_checkpoint(tiny_run)
+    assert state.finished and state.step == 400 and manifest.step == 400
+    assert [(c.start, c.end) for c in manifest.chunks] == [(0, 200), (200, 400)]  # one chunk per checkpoint
     assert TrainConfig.from_dict(json.loads((tiny_run / "config.json").read_text())).hidden_sizes == (32, 32)
     assert any((tiny_run / "tb").iterdir())
 
@@ -54,32 +52,25 @@ def test_same_seed_gives_the_same_numbers(tmp_path):
     assert rows[0] == rows[1]
 
 
-def test_resume_continues_the_run_with_its_buffer(tmp_path):
-    out = str(tmp_path / "run")
-    run_module("training.train", *TINY, "--steps", "200", "--out", out, check=True)
-    first = load_checkpoint(tmp_path / "run")
-    assert first.step == 200 and first.finished
-    run_module("training.train", *TINY, "--steps", "400", "--out", out, "--resume", check=True)
-    state = load_checkpoint(tmp_path / "run")
-    assert state.step == 400 and state.buffer["size"] == 400
-    torch.testing.assert_close(state.buffer["obs"][:200], first.buffer["obs"])
-    assert [int(r["step"]) for r in read_metrics(tmp_path / "run")] == [200, 400]
-
-
 def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
     out = tmp_path / "run"
     run_module("training.train", *TINY, "--steps", "200", "--precision", "bf16", "--out", str(out), check=True)
     assert json.loads((out / "config.json").read_text())["precision"] == "bf16"
-    state = load_checkpoint(out)
+    state, _ = load_checkpoint(out)
     assert all(v.dtype == torch.float32 for v in state.agent["actor"].values())  # fp32 masters are saved
     run_module("training.train", *TINY, "--steps", "400", "--precision", "fp32", "--out", str(out), "--resume",
                check=True)  # fmt: skip
-    assert load_checkpoint(out).step == 400
+    assert load_checkpoint(out)[0].step == 400
+    # The switch is recorded in config.json with the step it happened at.
+    assert json.loads((out / "config.json").read_text())["precision_changes"] == [
+        {"step": 200, "from": "bf16", "to": "fp32"}
+    ]
     run_module("training.export", str(out), "--out", str(tmp_path / "model"), check=True)
     # The default (auto) keeps a resumed run's precision: this one was switched to fp32.
     run_module("training.train", *TINY, "--steps", "600", "--out", str(out), "--resume", check=True)
     assert json.loads((out / "config.json").read_text())["precision"] == "fp32"
-    assert load_checkpoint(out).step == 600
+    assert load_checkpoint(out)[0].step == 600
+    assert len(json.loads((out / "config.json").read_text())["precision_changes"]) == 1
     # A new run with the default picks bf16 where the CPU multiplies it in hardware.
     auto = tmp_path / "auto"
     run_module("training.train", *TINY, "--steps", "200", "--out", str(auto), check=True)
@@ -87,28 +78,6 @@ def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
 
     expected = "bf16" if cpu_bf16_matmul() else "fp32"
     assert json.loads((auto / "config.json").read_text())["precision"] == expected
-
-
-def test_sigterm_writes_a_checkpoint_and_resume_finishes(tmp_path):
-    out = tmp_path / "run"
-    args = [*TINY, "--steps", "100000", "--checkpoint-every", "100", "--out", str(out)]
-    proc = subprocess.Popen([PYTHON, "-m", "training.train", *args], cwd=REPO, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.time() + 120
-        while not (out / "checkpoint.pt").exists() and time.time() < deadline:
-            time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM
-    assert "continue with --resume" in err
-    state = load_checkpoint(out)
-    assert not state.finished and 100 <= state.step < 100000
-    finish = state.step + 50
-    args = [*TINY, "--steps", str(finish), "--checkpoint-every", "100", "--out", str(out), "--resume"]
-    run_module("training.train", *args, check=True)
-    assert load_checkpoint(out).step == finish
 
 
 @pytest.mark.parametrize(
@@ -309,21 +278,3 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
         bad = run_module("training.baselines", *args, flag, value, "--out", str(tmp_path / "bad"))
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
         assert not (tmp_path / "bad").exists()
-
-
-def test_a_checkpoint_of_another_format_is_refused_with_one_line(tiny_run, tmp_path):
-    import shutil
-
-    from training.checkpoint import CHECKPOINT_FILE
-
-    run = tmp_path / "run"
-    shutil.copytree(tiny_run, run)
-    state = torch.load(run / CHECKPOINT_FILE, weights_only=True)
-    torch.save(state | {"format": 2}, run / CHECKPOINT_FILE)
-    resumed = run_module("training.train", *TINY, "--seed", "0", "--out", str(run), "--resume")
-    assert resumed.returncode == 2 and "checkpoint format 2" in resumed.stderr and "Traceback" not in resumed.stderr
-    exported = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
-    assert exported.returncode == 2 and "checkpoint format 2" in exported.stderr
-    torch.save({k: v for k, v in state.items() if k != "buffer"}, run / CHECKPOINT_FILE)
-    missing = run_module("training.train", *TINY, "--seed", "0", "--out", str(run), "--resume")
-    assert missing.returncode == 2 and "lacks buffer" in missing.stderr

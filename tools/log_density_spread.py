@@ -26,6 +26,7 @@ from training.agent import TRFPAgent
 from training.diagnostics import MC_STATES, action_log_density_samples
 from training.export import load_run
 from training.numerics import flush_subnormals
+from training.replay import buffer_observations
 
 HEADER = (
     "| run | step | draws | surrogate log p, mean +- std (min, max) | MC log p, mean +- std (min, max) "
@@ -37,7 +38,8 @@ HEADER = (
 def spread(run: Path, draws: int, seed: int) -> str:
     """One markdown row: the spread of ``draws`` draws of the two diagnostics on ``run``."""
     config, state = load_run(run, allow_unfinished=True)
-    size = state.buffer["size"]
+    observations = torch.from_numpy(buffer_observations(run, config.env, config.buffer_size))
+    size = len(observations)
     if size == 0:
         raise UsageError(f"{run}: the checkpoint's replay buffer is empty")
     low, high = np.asarray(state.action_low, np.float32), np.asarray(state.action_high, np.float32)
@@ -46,7 +48,7 @@ def spread(run: Path, draws: int, seed: int) -> str:
     torch.manual_seed(seed)
     surrogates, estimates, pulls, pooled = [], [], [], []
     for _ in range(draws):
-        obs = state.buffer["obs"][torch.randint(0, size, (MC_STATES,))]
+        obs = observations[torch.randint(0, size, (MC_STATES,))]
         samples = action_log_density_samples(agent, obs)
         if samples is None:
             raise UsageError(f"{run}: the sampler's last tail transition is noise-free; there is no density")
@@ -76,7 +78,7 @@ def spread(run: Path, draws: int, seed: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Print one row per run given."""
     parser = argparse.ArgumentParser(prog="python -m tools.log_density_spread", description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run folders (with checkpoint.pt)")
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (with a checkpoint)")
     parser.add_argument("--draws", type=int, default=40, help="draws of the diagnostics per run (default 40)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the states and noise (default 0)")
     args = parser.parse_args(argv)

@@ -26,13 +26,14 @@ from model_format import (
     ActionSpec,
     EvalResult,
     ModelCard,
+    SnapshotInfo,
     TimeEncoding,
     TrainingInfo,
     transport_plan,
     write_model_folder,
 )
 from training.agent import build_actors, build_critic, build_sampler
-from training.checkpoint import CHECKPOINT_FILE, CONFIG_FILE, Checkpoint, load_checkpoint, load_config
+from training.checkpoint import CONFIG_FILE, Checkpoint, CheckpointError, has_checkpoint, load_checkpoint, load_config
 from training.config import TrainConfig
 from training.flow import score_candidates
 from training.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
@@ -43,20 +44,22 @@ TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
 
 
 def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig, Checkpoint]:
-    """Config and checkpoint of a run folder, refusing anything unfit to export."""
-    if not (run_dir / CONFIG_FILE).exists() or not (run_dir / CHECKPOINT_FILE).exists():
-        raise UsageError(f"{run_dir} is not a run folder with {CONFIG_FILE} and {CHECKPOINT_FILE}")
+    """Config and checkpoint state of a run folder, refusing anything unfit to export."""
+    if not (run_dir / CONFIG_FILE).exists() or not has_checkpoint(run_dir):
+        raise UsageError(f"{run_dir} is not a run folder with {CONFIG_FILE} and a checkpoint")
     try:
         config = load_config(run_dir)
-        state = load_checkpoint(run_dir)
-    except Exception as exc:  # a corrupt file: say which, never a traceback
+        state, _ = load_checkpoint(run_dir)
+    except CheckpointError as exc:
+        raise UsageError(str(exc)) from None
+    except Exception as exc:  # a corrupt config.json: say which, never a traceback
         raise UsageError(f"{run_dir}: cannot read the run ({type(exc).__name__}: {exc})") from None
     try:
         same = TrainConfig.from_dict(state.config) == config  # defaults fill keys added later
     except (TypeError, ValueError):
         same = False
     if not same:
-        raise UsageError(f"{run_dir}: {CHECKPOINT_FILE} was written with another config than {CONFIG_FILE}")
+        raise UsageError(f"{run_dir}: the checkpoint was written with another config than {CONFIG_FILE}")
     if not state.finished and not allow_unfinished:
         raise UsageError(
             f"{run_dir}: the checkpoint is unfinished (step {state.step} of {config.steps}); "
@@ -65,7 +68,7 @@ def load_run(run_dir: Path, allow_unfinished: bool = False) -> tuple[TrainConfig
     return config, state
 
 
-def build_card(name: str, config: TrainConfig, state: Checkpoint) -> ModelCard:
+def build_card(name: str, config: TrainConfig, state: Checkpoint, snapshot: SnapshotInfo | None = None) -> ModelCard:
     """The model card of a run (file hashes are filled in when written)."""
     return ModelCard(
         name=name,
@@ -82,6 +85,7 @@ def build_card(name: str, config: TrainConfig, state: Checkpoint) -> ModelCard:
             command=state.command,
             wall_time_s=round(float(state.wall_time_s), 1),
             config=config.to_dict(),
+            snapshot=snapshot,
         ),
         eval={k: EvalResult(**v) for k, v in state.last_eval.items()},
     )
@@ -131,10 +135,11 @@ def check_parity(actor: VelocityFields, critic: TwinCritic, card: ModelCard, mod
     return worst
 
 
-def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> ModelCard:
-    """Export ``run_dir`` to the model folder ``out``; returns the written card."""
-    config, state = load_run(run_dir, allow_unfinished)
-    card = build_card(out.name, config, state)
+def export_state(
+    config: TrainConfig, state: Checkpoint, out: Path, name: str | None = None, snapshot: SnapshotInfo | None = None
+) -> ModelCard:
+    """Write the model folder ``out`` of a run's state (atomically, parity checked)."""
+    card = build_card(name or out.name, config, state, snapshot)
     fields, critic = build_networks(config, state)
     metadata = {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(card.format_version)}
     models = {
@@ -149,6 +154,12 @@ def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> Mode
     if gap > PARITY_TOLERANCE:
         raise RuntimeError(f"policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
     return write_model_folder(out, card, blobs)
+
+
+def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> ModelCard:
+    """Export ``run_dir`` to the model folder ``out``; returns the written card."""
+    config, state = load_run(run_dir, allow_unfinished)
+    return export_state(config, state, out)
 
 
 def main(argv: list[str] | None = None) -> int:

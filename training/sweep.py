@@ -246,17 +246,18 @@ def progress_line(trial: Trial) -> str:
     return f"{trial.task:<16} {trial.variant:<16} s{trial.seed}  {status:<8} step {int(last['step']):>8,}  {returns}"
 
 
-def connect(address: str) -> None:
-    """Start Ray here (``local``) or join a cluster (``auto``, ``ray://HOST:PORT``)."""
+def connect(address: str, cpus: int | None = None) -> None:
+    """Start Ray here (``local``, with ``cpus`` CPUs: trials at once) or join a cluster
+    (``auto``, ``ray://HOST:PORT``)."""
     import ray
 
     if address == "local":
-        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        ray.init(num_cpus=cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False)
     else:
         ray.init(address=address, log_to_driver=False)
 
 
-def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float) -> list[dict]:
+def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float, cpus: int | None = None) -> list[dict]:
     """Run the unfinished trials on Ray; returns each trial's result (finished ones skipped)."""
     import ray
 
@@ -271,7 +272,7 @@ def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float) -> li
     )
     if not todo:
         return []
-    connect(address)
+    connect(address, cpus)
     remote = ray.remote(num_cpus=1, max_retries=3)(run_trial)
     repo = str(Path(__file__).resolve().parent.parent)
     pending = {remote.remote(t, repo): t for t in todo}
@@ -305,6 +306,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dry-run", action="store_true", help="list the trials and their commands, start nothing")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field in every trial")
     p.add_argument("--refresh", type=float, default=30.0, help="seconds between progress blocks")
+    p.add_argument(
+        "--cpus",
+        type=int,
+        default=None,
+        help="with --address local: CPUs Ray may use, so trials at once (default: all)",
+    )
     args = p.parse_args(argv)
     try:
         overrides = {}
@@ -322,7 +329,9 @@ def main(argv: list[str] | None = None) -> int:
                 status = trial_status(Path(trial.folder))
                 print(f"{trial.name:<40} {status:<9} python {' '.join(trial.command())}")
             return 0
-        results = run_sweep(sweep, storage, args.address, args.refresh)
+        if args.cpus is not None and (args.cpus < 1 or args.address != "local"):
+            raise UsageError("--cpus must be at least 1 and goes with --address local (a cluster has its own)")
+        results = run_sweep(sweep, storage, args.address, args.refresh, args.cpus)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

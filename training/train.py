@@ -3,15 +3,20 @@
     python -m training.train --env Hopper-v5 --steps 100000 --seed 0 --out runs/hopper-s0
 
 The run folder gets ``config.json``, ``metrics.csv`` (one row per evaluation),
-TensorBoard events in ``tb/`` and ``checkpoint.pt`` (written atomically every
-``--checkpoint-every`` steps, at the end, and on Ctrl-C or SIGTERM). ``--resume``
-continues an interrupted run, replay buffer included.
+TensorBoard events in ``tb/``, the servable snapshots ``best/`` and ``last/`` (written at
+every evaluation, ``training.snapshots``) and the portable checkpoint ``checkpoint/``
+(every ``--checkpoint-every`` steps, at the end, and on Ctrl-C or SIGTERM;
+``training.checkpoint``). ``--resume`` continues the run exactly where it stopped, on
+this machine or, from a copy of the folder, on another: the replay buffer is regenerated
+from the recorded actions (``training.replay``).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
+import json
 import shlex
 import signal
 import sys
@@ -26,12 +31,19 @@ from envs import UsageError, make_env, run_episodes
 from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
 from training.checkpoint import (
-    CHECKPOINT_FILE,
     CONFIG_FILE,
+    ActionLog,
     Checkpoint,
     CheckpointError,
+    Manifest,
+    checkpoint_dir,
+    compatibility_problems,
+    has_checkpoint,
     load_checkpoint,
     load_config,
+    load_precision_changes,
+    machine_name,
+    remove_unlisted_files,
     save_checkpoint,
     save_config,
 )
@@ -39,8 +51,10 @@ from training.config import TrainConfig, add_config_arguments, config_difference
 from training.diagnostics import diagnostics
 from training.metrics import MetricsCSV, truncate_metrics
 from training.numerics import flush_subnormals
-from training.precision import resolve_precision
+from training.precision import cpu_bf16_matmul, resolve_precision
 from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
+from training.replay import replay
+from training.snapshots import write_snapshots
 
 
 def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
@@ -80,12 +94,11 @@ def resolve_device(name: str) -> torch.device:
 
 def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> bool:
     """Check the run folder against ``--resume``; return whether to resume from it."""
-    has_checkpoint = (out / CHECKPOINT_FILE).exists()
     if not resume:
         if out.exists() and any(out.iterdir()):
             raise UsageError(f"run folder {out} already exists; pass --resume to continue it or choose another --out")
         return False
-    if not has_checkpoint:
+    if not has_checkpoint(out):
         if (out / CONFIG_FILE).exists():
             raise UsageError(f"{out} has no checkpoint to resume yet; remove it to start over")
         return False  # nothing to resume: start the run
@@ -119,8 +132,9 @@ class TrainingRun:
     """One run folder being trained: set up (or restored), stepped, evaluated, checkpointed.
 
     ``run()`` is the loop of Algorithm 1: an env step with the stochastic sampler, then
-    ``updates_per_step`` updates; every ``eval_every`` steps both evaluation protocols and
-    one metrics row; a checkpoint every ``checkpoint_every`` steps and at every exit.
+    ``updates_per_step`` updates; every ``eval_every`` steps both evaluation protocols,
+    one metrics row and the snapshots; a checkpoint every ``checkpoint_every`` steps and
+    at every exit.
     """
 
     def __init__(self, config: TrainConfig, out: Path, resume: bool = False, command: str = ""):
@@ -128,65 +142,118 @@ class TrainingRun:
         self.device = resolve_device(config.device)
         self.config, self.out, self.command = config, out, command
         self.resuming = prepare_run_dir(out, config, resume)
-        saved = load_config(out).precision if self.resuming else None  # auto keeps a resumed run's
-        config.precision = resolve_precision(config.precision, self.device, saved)  # recorded in config.json
+        self.saved_precision = load_config(out).precision if self.resuming else None
+        requested = config.precision
+        config.precision = resolve_precision(requested, self.device, self.saved_precision)  # recorded in config.json
+        if self.resuming and requested == "auto" and config.precision == "bf16" and not cpu_bf16_matmul():
+            print(
+                "note: this run trains in bf16, which this CPU has no bf16 matmul instructions for (emulated, "
+                "much slower); pass --precision fp32 to switch it (recorded in config.json)",
+                file=sys.stderr,
+            )
         flush_subnormals()  # before torch starts its worker threads (training.numerics)
         if config.threads:
             torch.set_num_threads(config.threads)
         self.env = make_env(config.env, seed=config.seed)
         self.eval_env = make_env(config.env)
-        obs_dim, act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
+        self.obs_dim, self.act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         torch.manual_seed(config.seed)
-        self.agent = TRFPAgent(config, obs_dim, self.env.action_space.low, self.env.action_space.high, self.device)
-        self.buffer = ReplayBuffer(min(config.buffer_size, config.steps), obs_dim, act_dim, self.device)
+        space = self.env.action_space
+        self.agent = TRFPAgent(config, self.obs_dim, space.low, space.high, self.device)
+        self.buffer = ReplayBuffer(min(config.buffer_size, config.steps), self.obs_dim, self.act_dim, self.device)
         self.step, self.wall_offset, self.episodes, self.last_eval = 0, 0.0, 0, {}
-        self.updates, self.latest = 0, {}
+        self.updates, self.latest, self.best = 0, {}, None
         self.recent_returns: collections.deque[float] = collections.deque(maxlen=10)
+        self.manifest = Manifest(
+            env_id=config.env,
+            obs_dim=self.obs_dim,
+            act_dim=self.act_dim,
+            step=0,
+            state_file="",
+            state_sha256="",
+            first_reset_seed=config.seed,
+            chunks=[],
+        )
+        self.action_log = ActionLog(start=0)
 
     def restore(self) -> None:
-        """Continue from ``checkpoint.pt``: networks, optimizers, buffer, RNG and counters."""
+        """Continue from the portable checkpoint: networks, optimizers, RNG and counters
+        from its state file, the replay buffer and the env's state by replaying its
+        recorded actions."""
         try:
-            state = load_checkpoint(self.out, map_location=self.device)
+            state, manifest = load_checkpoint(self.out, map_location=self.device)
+            problems = compatibility_problems(manifest, self.config.env, self.obs_dim, self.act_dim)
+            if problems:
+                raise CheckpointError(f"{self.out}: the checkpoint cannot continue here: " + "; ".join(problems))
+            remove_unlisted_files(self.out, manifest)
+            self.agent.load_state_dict(state.agent)
+            report = replay(self.env, self.out, manifest, self.buffer.add)
         except CheckpointError as exc:
             raise UsageError(str(exc)) from None
-        self.agent.load_state_dict(state.agent)
-        self.buffer.load_state_dict(state.buffer)
         torch.set_rng_state(state.torch_rng.cpu())  # map_location may have moved it
+        self.env.action_space.np_random.bit_generator.state = json.loads(state.action_space_rng)
         self.step, self.wall_offset = state.step, state.wall_time_s
-        self.episodes, self.last_eval = state.episodes, state.last_eval
-        self.command = state.command or self.command
+        self.episodes, self.updates, self.last_eval = state.episodes, state.updates, state.last_eval
+        self.best, self.command = state.best_one_step, state.command or self.command
+        self.obs, self.episode_return = report.obs, report.episode_return
+        self.recent_returns.extend(report.returns)
+        record = {
+            "step": self.step,
+            "reproduced": report.reproduced,
+            "differing_chunks": len(report.differing_chunks),
+            "end_mismatches": report.end_mismatches,
+            "replay_s": round(report.seconds, 1),
+            "precision": self.config.precision,
+            "machine": machine_name(),
+        }
+        self.manifest = dataclasses.replace(manifest, resumes=[*manifest.resumes, record])
+        self.action_log = ActionLog(start=self.step)
+        print(f"resuming {self.out} at step {self.step:,}: {report.summary()}", file=sys.stderr)
         truncate_metrics(self.out, self.step)
 
-    def checkpoint(self, finished: bool) -> None:
-        """Write ``checkpoint.pt`` (atomically)."""
+    def state(self, finished: bool) -> Checkpoint:
+        """Where the run stands now, as the checkpoint's state file holds it."""
         space = self.env.action_space
-        save_checkpoint(
-            self.out,
-            Checkpoint(
-                config=self.config.to_dict(),
-                step=self.step,
-                finished=finished,
-                wall_time_s=self.wall_offset + time.perf_counter() - self.started,
-                episodes=self.episodes,
-                last_eval=self.last_eval,
-                command=self.command,
-                obs_dim=self.env.observation_space.shape[0],
-                action_low=space.low.tolist(),
-                action_high=space.high.tolist(),
-                agent=self.agent.state_dict(),
-                buffer=self.buffer.state_dict(),
-                torch_rng=torch.get_rng_state(),
-            ),
+        return Checkpoint(
+            config=self.config.to_dict(),
+            step=self.step,
+            finished=finished,
+            wall_time_s=self.wall_offset + time.perf_counter() - self.started,
+            episodes=self.episodes,
+            updates=self.updates,
+            last_eval=self.last_eval,
+            best_one_step=self.best,
+            command=self.command,
+            obs_dim=self.obs_dim,
+            action_low=space.low.tolist(),
+            action_high=space.high.tolist(),
+            agent=self.agent.state_dict(),
+            torch_rng=torch.get_rng_state(),
+            action_space_rng=json.dumps(space.np_random.bit_generator.state),
         )
 
+    def checkpoint(self, finished: bool) -> None:
+        """Write the steps since the last checkpoint as a new chunk, then the state file
+        and the manifest (``training.checkpoint``: a crash leaves the previous one whole)."""
+        chunk = self.action_log.flush(checkpoint_dir(self.out), self.act_dim)
+        if chunk is not None:
+            self.manifest = dataclasses.replace(self.manifest, chunks=[*self.manifest.chunks, chunk])
+        self.manifest = save_checkpoint(self.out, self.state(finished), self.manifest)
+
     def env_step(self) -> None:
-        """One env step: random actions before ``learning_starts``, then the hybrid sampler."""
+        """One env step: random actions before ``learning_starts``, then the hybrid sampler.
+
+        The action goes to the env as float32, exactly as the checkpoint records it, so a
+        replay of the record steps the env the same way.
+        """
         if self.step < self.config.learning_starts:
             action = self.env.action_space.sample()
         else:
             action = self.agent.explore(self.obs)
+        action = np.asarray(action, np.float32)
         next_obs, reward, terminated, truncated, _ = self.env.step(action)
         self.buffer.add(self.obs, action, reward, next_obs, terminated)
+        self.action_log.record(self.obs, action, reward, next_obs, terminated, truncated)
         self.episode_return += float(reward)
         self.obs = next_obs
         if terminated or truncated:
@@ -204,7 +271,8 @@ class TrainingRun:
                 self.updates += 1
 
     def evaluate_and_log(self) -> dict:
-        """Both protocols, the diagnostics, and one metrics row (CSV and TensorBoard)."""
+        """Both protocols, the diagnostics, one metrics row (CSV and TensorBoard), and the
+        snapshots ``last/`` and ``best/``."""
         now = time.perf_counter()
         window_s = max(now - self.window[2], 1e-9)
         row = {
@@ -233,26 +301,33 @@ class TrainingRun:
             if key != "step":
                 self.writer.add_scalar(key, float(value), self.step)
         self.writer.flush()
+        try:  # on a forked RNG too: building the export's networks draws initial weights
+            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+                state = self.state(finished=self.step >= self.config.steps)
+                self.best = write_snapshots(self.out, self.config, state, self.best)
+        except RuntimeError as exc:  # export's parity check: the previous snapshots stay
+            print(f"warning: no snapshot at step {self.step}: {exc}", file=sys.stderr)
         return row
 
     def run(self) -> dict:
         """Train to ``config.steps`` (or a stop signal); returns the last evaluation."""
         config, out = self.config, self.out
         out.mkdir(parents=True, exist_ok=True)
+        changes = load_precision_changes(out) if self.resuming else []
         if self.resuming:
             self.restore()
-        save_config(out, config)
+            if config.precision != self.saved_precision:
+                changes.append({"step": self.step, "from": self.saved_precision, "to": config.precision})
+        else:
+            self.obs, _ = self.env.reset(seed=self.manifest.first_reset_seed)
+            self.episode_return = 0.0
+        save_config(out, config, changes)
         from torch.utils.tensorboard import SummaryWriter  # imported late: slow to import
 
         self.writer = SummaryWriter(str(out / "tb"), purge_step=self.step if self.resuming else None)
         self.metrics_csv = MetricsCSV(out)
-        # A resumed run starts a fresh episode, seeded by the step it resumes at.
-        self.obs, _ = self.env.reset(seed=config.seed + self.step)
-        if self.resuming:
-            self.env.action_space.seed(config.seed + self.step)
-        self.episode_return = 0.0
-        self.started = time.perf_counter()
-        self.window = (self.step, 0, self.started)  # (step, updates, time) at the last evaluation
+        self.started = time.perf_counter()  # the replay is not training time
+        self.window = (self.step, self.updates, self.started)  # (step, updates, time) at the last evaluation
         bar = tqdm(
             total=config.steps, initial=self.step, desc=config.env, unit="step", dynamic_ncols=True, mininterval=1.0
         )

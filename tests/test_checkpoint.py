@@ -1,0 +1,222 @@
+"""The portable checkpoint and the snapshots: resume anywhere, refuse what cannot resume."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import torch
+
+from model_format import load_card
+from tests.conftest import PYTHON, REPO, TINY, run_module, serve
+from training.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_manifest
+from training.config import TrainConfig
+from training.metrics import read_metrics
+from training.replay import buffer_observations
+from training.train import TrainingRun
+
+VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # timings differ run to run
+# Long enough that a SIGTERM after the first checkpoint lands mid-run.
+LONG = [*TINY, "--steps", "1500", "--eval-every", "500", "--checkpoint-every", "500", "--seed", "1", "--threads", "1"]
+
+
+def tensors_equal(a, b) -> bool:
+    """Exact equality of nested state dicts (tensors compared bit for bit)."""
+    if isinstance(a, dict):
+        return set(a) == set(b) and all(tensors_equal(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(tensors_equal(x, y) for x, y in zip(a, b))
+    if torch.is_tensor(a):
+        return torch.equal(a, b)
+    return a == b
+
+
+def portable_copy(run: Path, dest: Path) -> Path:
+    """What a fresh clone holds of a run: config.json and checkpoint/ only."""
+    dest.mkdir(parents=True)
+    shutil.copy2(run / "config.json", dest / "config.json")
+    shutil.copytree(checkpoint_dir(run), checkpoint_dir(dest))
+    return dest
+
+
+def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(tmp_path):
+    whole = tmp_path / "whole"
+    run_module("training.train", *LONG, "--out", str(whole), check=True)
+
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([PYTHON, "-m", "training.train", *LONG, "--out", str(cut)], cwd=REPO,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.time() + 120
+        while not (checkpoint_dir(cut) / MANIFEST_FILE).exists() and time.time() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM and "continue with --resume" in err
+    stopped = load_manifest(cut).step
+    assert 500 <= stopped < 1500
+    # Another folder holding only the portable part; the original run folder is gone.
+    fresh = portable_copy(cut, tmp_path / "elsewhere" / "run")
+    shutil.rmtree(cut)
+    resumed = run_module("training.train", *LONG, "--out", str(fresh), "--resume", check=True)
+    assert f"at step {stopped:,}" in resumed.stderr and "bit for bit" in resumed.stderr
+
+    a, manifest_a = load_checkpoint(whole)
+    b, manifest_b = load_checkpoint(fresh)
+    assert a.step == b.step == 1500 and a.episodes == b.episodes and a.updates == b.updates
+    assert tensors_equal(a.agent, b.agent)  # the same updates, to the last bit
+    assert torch.equal(a.torch_rng, b.torch_rng) and a.action_space_rng == b.action_space_rng
+    config = TrainConfig.from_dict(a.config)
+    assert np.array_equal(
+        buffer_observations(whole, config.env, config.buffer_size),
+        buffer_observations(fresh, config.env, config.buffer_size),
+    )
+    first_a, first_b = manifest_a.chunks[0], manifest_b.chunks[0]  # both runs' steps 0-500
+    assert (first_a.end, first_a.transitions_sha256) == (first_b.end, first_b.transitions_sha256)
+    assert manifest_b.resumes[0]["step"] == stopped and manifest_b.resumes[0]["reproduced"] is True
+    strip = lambda run: [{k: v for k, v in r.items() if k not in VARYING} for r in read_metrics(run)]  # noqa: E731
+    # The resumed folder logs the evaluations from the resume on, identical to the whole run's.
+    assert strip(fresh) == [r for r in strip(whole) if int(r["step"]) > stopped]
+
+
+def test_the_replayed_buffer_is_the_buffer_the_run_trained_on(tmp_path):
+    config = TrainConfig(
+        env="MultiGoal-v0", steps=300, learning_starts=100, eval_every=300, eval_episodes=1,
+        hidden_sizes=(16, 16), batch_size=16, checkpoint_every=120, buffer_size=250, threads=1,
+    )  # fmt: skip
+    run = TrainingRun(config, tmp_path / "run")
+    run.run()
+    resumed = TrainingRun(TrainConfig.from_dict(config.to_dict()), tmp_path / "run", resume=True)
+    resumed.restore()
+    for name in ("obs", "action", "reward", "next_obs", "terminated"):  # a full ring: the newest 250
+        assert torch.equal(getattr(run.buffer, name), getattr(resumed.buffer, name)), name
+    assert (resumed.buffer.position, resumed.buffer.size) == (run.buffer.position, run.buffer.size)
+    assert np.array_equal(resumed.obs, run.obs) and resumed.episode_return == run.episode_return
+
+
+def resume_error(run: Path) -> str:
+    """Resume ``run``; it must be refused with one line and exit code 2, changing nothing."""
+    before = (checkpoint_dir(run) / MANIFEST_FILE).read_bytes()
+    proc = run_module("training.train", *TINY, "--seed", "0", "--steps", "600", "--out", str(run), "--resume")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert (checkpoint_dir(run) / MANIFEST_FILE).read_bytes() == before
+    return proc.stderr.strip().splitlines()[-1]
+
+
+def edit_manifest(run: Path, **changes) -> None:
+    path = checkpoint_dir(run) / MANIFEST_FILE
+    path.write_text(json.dumps(json.loads(path.read_text()) | changes))
+
+
+def test_a_corrupt_truncated_or_foreign_checkpoint_is_refused_with_one_line(tiny_run, tmp_path):
+    def copy(name: str) -> Path:
+        return portable_copy(tiny_run, tmp_path / name)
+
+    run = copy("chunk")
+    chunk = checkpoint_dir(run) / load_manifest(run).chunks[1].file
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    assert "is corrupt or truncated" in resume_error(run) and chunk.name in resume_error(run)
+
+    run = copy("state")
+    state = checkpoint_dir(run) / load_manifest(run).state_file
+    state.write_bytes(state.read_bytes()[:1000])
+    assert "is corrupt or truncated" in resume_error(run)
+    exported = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
+    assert exported.returncode == 2 and "is corrupt or truncated" in exported.stderr
+    assert not (tmp_path / "m").exists()
+
+    run = copy("missing")
+    (checkpoint_dir(run) / load_manifest(run).chunks[0].file).unlink()
+    assert "is missing" in resume_error(run)
+
+    run = copy("env")
+    edit_manifest(run, env_id="Hopper-v5")
+    assert "written by a Hopper-v5 run, this run is MultiGoal-v0" in resume_error(run)
+
+    run = copy("shape")
+    edit_manifest(run, obs_dim=3)
+    assert "3/2 dims, the env's 2/2" in resume_error(run)
+
+    run = copy("versions")
+    manifest = json.loads((checkpoint_dir(run) / MANIFEST_FILE).read_text())
+    edit_manifest(run, versions=manifest["versions"] | {"mujoco": "2.3.7"})
+    assert "mujoco 2.3.7" in resume_error(run) and "another major version" in resume_error(run)
+
+    run = copy("format")
+    edit_manifest(run, format=1)
+    assert "checkpoint format 1" in resume_error(run)
+
+    run = copy("json")
+    (checkpoint_dir(run) / MANIFEST_FILE).write_text("{not json")
+    assert "is not valid JSON" in resume_error(run)
+
+
+def test_transitions_that_differ_from_the_record_are_reported_not_hidden(tiny_run, tmp_path):
+    run = portable_copy(tiny_run, tmp_path / "run")
+    manifest = json.loads((checkpoint_dir(run) / MANIFEST_FILE).read_text())
+    manifest["chunks"][0]["transitions_sha256"] = "0" * 64  # as if another CPU stepped the env differently
+    (checkpoint_dir(run) / MANIFEST_FILE).write_text(json.dumps(manifest))
+    proc = run_module("training.train", *TINY, "--seed", "0", "--steps", "600", "--out", str(run), "--resume")
+    assert proc.returncode == 0, proc.stderr
+    assert "1 chunk(s) regenerate transitions that differ from the original run's" in proc.stderr
+    record = load_manifest(run).resumes[-1]
+    assert record["step"] == 400 and record["reproduced"] is False and record["differing_chunks"] == 1
+    assert load_manifest(run).step == 600
+
+
+def test_best_and_last_snapshots_follow_their_rule_and_serve(tiny_run):
+    rows = read_metrics(tiny_run)
+    returns = {int(r["step"]): float(r["eval/one_step_return_mean"]) for r in rows}
+    best, last = load_card(tiny_run / "best"), load_card(tiny_run / "last")  # hashes checked
+    assert last.training.snapshot.rule == "last" and last.training.snapshot.step == 400
+    assert best.training.snapshot.rule == "best_one_step"
+    assert best.training.snapshot.step == max(returns, key=returns.get)  # the first of equal bests
+    assert best.training.snapshot.one_step_return_mean == max(returns.values())
+    assert best.eval["one_step"].return_mean == max(returns.values())
+    assert load_checkpoint(tiny_run)[0].best_one_step == {"step": best.training.snapshot.step,
+                                                         "return_mean": max(returns.values())}  # fmt: skip
+    # TRFP_MODEL_DIR pointed at the run folder serves both (checkpoint/ and tb/ hold no card).
+    with serve(tiny_run) as url:
+        listed = httpx.get(f"{url}/models").json()
+        assert {m["name"] for m in listed["models"]} == {"best", "last"}
+        for name in ("best", "last"):
+            reply = httpx.post(f"{url}/act", json={"model": name, "observation": [0.5, -0.5], "steps": 1})
+            assert reply.status_code == 200 and len(reply.json()["action"]) == 2
+
+
+def test_a_kill_mid_snapshot_leaves_a_servable_folder(tiny_run, tmp_path):
+    dest = tmp_path / "snap"
+    shutil.copytree(tiny_run / "last", dest)
+    writer = (
+        "import sys\nfrom pathlib import Path\nfrom model_format import read_card, write_model_folder\n"
+        "src = Path(sys.argv[1]); card = read_card(src)\n"
+        "blobs = {n: (src / n).read_bytes() for n in card.onnx_files}\n"
+        "i = 0\nwhile True:\n"
+        "    i += 1\n"
+        "    write_model_folder(sys.argv[2], card.model_copy(update={'name': f'v{i}'}), blobs)\n"
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        proc = subprocess.Popen([PYTHON, "-c", writer, str(tiny_run / "last"), str(dest)], cwd=REPO)
+        time.sleep(1.0 + rng.uniform(0, 0.5))  # past interpreter start: mid-write of some folder
+        proc.kill()
+        proc.wait()
+        assert load_card(dest).name.startswith(("v", "MultiGoal")), "the folder must be whole"
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name != "snap"]
+    assert all(name.startswith(".snap.") for name in leftovers)  # hidden: never served
+
+
+def test_resume_before_any_checkpoint_starts_the_run(tmp_path):
+    out = tmp_path / "run"
+    run_module("training.train", *TINY, "--steps", "200", "--out", str(out), "--resume", check=True)
+    assert load_manifest(out).step == 200
