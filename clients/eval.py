@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import sys
-from collections import Counter
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
@@ -23,7 +22,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import numpy as np
 
 from clients.remote import RemotePolicy, RemotePolicyError
-from envs import UsageError
+from envs import UsageError, goal_visits
 
 
 def make_env(env_id: str, num_envs: int, record_video: Path | None):
@@ -107,8 +106,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         "latency_ms_p99": float(np.percentile(latencies_ms, 99)),
     }
     if args.env == "MultiGoal-v0":
-        counts = Counter(r.goal for r in results)
-        summary["goals_reached"] = {str(g): counts.get(g, 0) for g in range(4)} | {"none": counts.get(-1, 0)}
+        summary["goals_reached"] = goal_visits(results)
     if args.record_video is not None:
         summary["videos"] = sorted(str(p) for p in args.record_video.glob("*.mp4"))
     return summary

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -17,6 +18,12 @@ class Episode:
     length: int
     goal: int = -1  # MultiGoal-v0: index of the goal reached, -1 if none
     positions: np.ndarray | None = None  # the visited observations, when kept
+
+
+def goal_visits(episodes: list[Episode]) -> dict[str, int]:
+    """MultiGoal-v0: how many episodes ended at each goal ("0"-"3") and at none ("none")."""
+    counts = Counter(e.goal for e in episodes)
+    return {str(g): counts.get(g, 0) for g in range(4)} | {"none": counts.get(-1, 0)}
 
 
 def run_episodes(

@@ -25,6 +25,10 @@ def test_tiny_run_writes_a_complete_run_folder(tiny_run):
     assert float(rows[-1]["losses/critic"]) > 0 and rows[-1]["eval/standard_return_mean"]
     # MultiGoal-v0 has a time limit: each protocol logs the share of episodes reaching it.
     assert all(0 <= float(rows[-1][f"eval/{p}_full_length"]) <= 1 for p in ("standard", "one_step"))
+    # ... and, MultiGoal-v0 being the multimodality check, where each of the 2 episodes ended.
+    for protocol in ("standard", "one_step"):
+        visits = [int(rows[-1][f"eval/{protocol}_goals_{g}"]) for g in ("0", "1", "2", "3", "none")]
+        assert sum(visits) == 2 and min(visits) >= 0
     state, manifest = load_checkpoint(tiny_run)
     assert state.finished and state.step == 400 and manifest.step == 400
     assert [(c.start, c.end) for c in manifest.chunks] == [(0, 200), (200, 400)]  # one chunk per checkpoint

@@ -20,12 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from envs import UsageError, make_env, run_episodes
+from envs import UsageError, goal_visits, make_env, run_episodes
 from model_format import CARD_FILE, EvalResult, ModelFolderError, load_card
 from training.config import check_flags
 from training.files import atomic_write_text
@@ -53,8 +52,7 @@ def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episode
             row = {"steps": k, "candidates": n, "nfe": nfe, "mean": float(returns.mean()), "std": float(returns.std())}
             row["full_length"] = float(np.mean([r.length >= max_steps for r in results])) if max_steps else None
             if any(r.goal >= 0 for r in results) or policy.card.env_id == "MultiGoal-v0":
-                counts = Counter(r.goal for r in results)  # MultiGoal-v0: visits per goal, -1 = none
-                row["goals"] = {str(g): counts.get(g, 0) for g in range(4)} | {"none": counts.get(-1, 0)}
+                row["goals"] = goal_visits(results)
             rows.append(row)
     env.close()
     return rows

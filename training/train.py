@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs import UsageError, make_env, run_episodes
+from envs import UsageError, goal_visits, make_env, run_episodes
 from training.agent import TRFPAgent
 from training.buffer import ReplayBuffer
 from training.checkpoint import (
@@ -80,6 +80,8 @@ def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
             "full_length": float(np.mean([e.length >= time_limit for e in episodes])) if time_limit else None,
             "first_env_seed": config.seed + EVAL_SEED_OFFSET,
         }
+        if config.env == "MultiGoal-v0":  # the paper's multimodality check: which goals are reached
+            results[protocol]["goals"] = goal_visits(episodes)
     return results
 
 
@@ -291,6 +293,8 @@ class TrainingRun:
             row[f"eval/{protocol}_return_std"] = result["return_std"]
             if result["full_length"] is not None:
                 row[f"eval/{protocol}_full_length"] = result["full_length"]
+            for goal, visits in result.get("goals", {}).items():
+                row[f"eval/{protocol}_goals_{goal}"] = visits
         row.update({k: float(v) for k, v in self.latest.items()})
         if self.buffer.size >= self.config.batch_size:
             # On a forked RNG: the diagnostics leave the training's random stream alone.
