@@ -69,6 +69,21 @@ def test_a_tiny_sweep_interrupted_and_resumed_finishes_every_trial_once(tmp_path
     assert "wrote" in figure.stdout and (tmp_path / "curves.png").stat().st_size > 10_000
 
 
+def test_a_fresh_sweep_folder_runs_its_sac_trials_too(tmp_path):
+    # The sweep writes trial.json and log.txt into a trial's folder before the trainer starts:
+    # the SAC baseline must start there as training.train does, and keep those files.
+    sweep, storage = tmp_path / "sac.toml", tmp_path / "new"
+    sweep.write_text(TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").split("[variants.shared]")[0]
+                     + '[variants.shared]\nprefix_network = "shared"\n[variants.sac]\nmethod = "sac"\n')  # fmt: skip
+    proc = run_module("training.sweep", str(sweep), "--storage", str(storage), "--cpus", "1", "--refresh", "1",
+                      timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "2 of 2 trials finished, 0 failed this time" in proc.stdout
+    assert _statuses(storage) == {"MultiGoal-v0-shared-s0": "finished", "MultiGoal-v0-sac-s0": "finished"}
+    assert [int(r["step"]) for r in read_metrics(storage / "MultiGoal-v0-sac-s0")] == [300, 600]
+    assert (storage / "MultiGoal-v0-sac-s0" / "log.txt").stat().st_size > 0
+
+
 def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     sweep, storage = tmp_path / "fail.toml", tmp_path / "storage"
     one_seed = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("steps = 600", "steps = 300")

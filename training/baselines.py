@@ -34,12 +34,13 @@ import torch
 from envs import UsageError, make_env, run_episodes
 from training.config import check_flags
 from training.files import atomic_write_bytes, atomic_write_text
-from training.metrics import MetricsCSV, read_metrics, truncate_metrics
+from training.metrics import METRICS_FILE, MetricsCSV, read_metrics, truncate_metrics
 from training.numerics import flush_subnormals
 from training.protocols import EVAL_SEED_OFFSET
 
 CHECKPOINTS = "checkpoints"  # one complete folder per evaluation step; its state.json is written last
 STATE_FILE = "state.json"
+RUN_FILES = ("config.json", METRICS_FILE, "sac.zip")  # what a run writes beside CHECKPOINTS
 # Config fields a resumed run must share with the run it continues.
 RESUME_FIELDS = (
     "env",
@@ -167,15 +168,18 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
     if args.out.exists() and any(args.out.iterdir()):
         if not args.resume:
             raise UsageError(f"run folder {args.out} already exists; choose another --out (or pass --resume)")
-        _check_resumable(args.out, config)
-        rows = read_metrics(args.out)
-        if (args.out / "sac.zip").exists() and rows and int(rows[-1]["step"]) == args.steps:
-            print(f"{args.out} has finished already", file=sys.stderr)
-            return {k: float(v) for k, v in rows[-1].items()}
-        checkpoint = latest_checkpoint(args.out)
-        if checkpoint is None:
-            print(f"{args.out} is unfinished and has no checkpoint yet, so it starts over", file=sys.stderr)
-            shutil.rmtree(args.out)
+        if (args.out / "config.json").exists():  # else only files of others (a sweep's trial.json): start
+            _check_resumable(args.out, config)
+            rows = read_metrics(args.out)
+            if (args.out / "sac.zip").exists() and rows and int(rows[-1]["step"]) == args.steps:
+                print(f"{args.out} has finished already", file=sys.stderr)
+                return {k: float(v) for k, v in rows[-1].items()}
+            checkpoint = latest_checkpoint(args.out)
+            if checkpoint is None:
+                print(f"{args.out} is unfinished and has no checkpoint yet, so it starts over", file=sys.stderr)
+                for name in RUN_FILES:  # the run's own files only
+                    (args.out / name).unlink(missing_ok=True)
+                shutil.rmtree(args.out / CHECKPOINTS, ignore_errors=True)  # incomplete steps only
     env, eval_env = make_env(args.env, seed=args.seed), make_env(args.env)
     flush_subnormals()  # SB3's torch too (training.numerics)
     if args.threads:
