@@ -50,7 +50,7 @@ def session_options(threads: int) -> ort.SessionOptions:
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    # Trained critics underflow into subnormals (see training.numerics); flushing them
+    # Trained critics underflow into subnormals (see training.algo.numerics); flushing them
     # measured 8.4 -> 6.9 ms per 256-observation call of the shipped Walker2d-v5 policy.
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
     options.log_severity_level = 3

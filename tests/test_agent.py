@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from training.agent import TRFPAgent
-from training.config import TrainConfig
-from training.flow import (
+from training.algo.agent import TRFPAgent
+from training.algo.flow import (
     integrate,
 )
+from training.run.config import TrainConfig
 
 torch.manual_seed(0)
 
@@ -22,7 +22,7 @@ def _agent(**overrides) -> TRFPAgent:
 @pytest.mark.parametrize("tail", [0, 1, 2])
 def test_update_runs_and_changes_every_network(tail):
     agent = _agent(tail_steps=tail, batch_size=16)
-    from training.buffer import ReplayBuffer
+    from training.algo.buffer import ReplayBuffer
 
     buffer = ReplayBuffer(64, 3, 2, torch.device("cpu"))
     for _ in range(64):
@@ -46,7 +46,7 @@ def test_tail_off_ablation_still_trains_the_actor():
 
 
 def _fixed_batch(n: int = 64):
-    from training.buffer import Batch
+    from training.algo.buffer import Batch
 
     g = torch.Generator().manual_seed(3)
     return Batch(
@@ -86,8 +86,8 @@ def test_a_bf16_update_moves_the_losses_as_fp32_does(prefix_network):
 
 
 def test_bf16_twins_take_fp32_give_fp32_and_stay_close_to_the_masters():
-    from training.networks import FlowActor, TwinCritic
-    from training.precision import Bf16Copy
+    from training.algo.networks import FlowActor, TwinCritic
+    from training.algo.precision import Bf16Copy
 
     actor, critic = FlowActor(3, 2, (16, 16)), TwinCritic(3, 2, (16, 16))
     obs, u, t = torch.randn(5, 3), torch.randn(5, 2), torch.rand(5, 1)
@@ -100,8 +100,8 @@ def test_bf16_twins_take_fp32_give_fp32_and_stay_close_to_the_masters():
 
 
 def test_bf16_gradients_reach_the_masters_as_fp32_overwritten_not_accumulated():
-    from training.networks import FlowActor
-    from training.precision import Bf16Copy
+    from training.algo.networks import FlowActor
+    from training.algo.precision import Bf16Copy
 
     actor = FlowActor(3, 2, (16, 16))
     twin = Bf16Copy(actor)
@@ -126,7 +126,7 @@ def test_bf16_gradients_reach_the_masters_as_fp32_overwritten_not_accumulated():
 
 
 def test_precision_auto_follows_the_hardware(monkeypatch):
-    from training import precision
+    from training.algo import precision
 
     monkeypatch.setattr(precision, "cpu_bf16_matmul", lambda: True)
     assert precision.resolve_precision("auto", torch.device("cpu")) == "bf16"
@@ -137,14 +137,14 @@ def test_precision_auto_follows_the_hardware(monkeypatch):
     assert precision.resolve_precision("auto", torch.device("cpu")) == "fp32"
     assert precision.resolve_precision("auto", torch.device("cpu"), resumed="bf16") == "bf16"
     assert precision.resolve_precision("bf16", torch.device("cpu")) == "bf16"
-    from training.config import TrainConfig
+    from training.run.config import TrainConfig
 
     assert TrainConfig().precision == "auto"  # the default (bf16 where the CPU multiplies it in hardware)
 
 
 def test_acting_at_batch_one_runs_on_one_thread_and_restores_the_count(monkeypatch):
-    from training import agent as agent_module
-    from training.numerics import one_thread
+    from training.algo import agent as agent_module
+    from training.algo.numerics import one_thread
 
     before = torch.get_num_threads()
     torch.set_num_threads(2)

@@ -15,10 +15,10 @@ import torch
 
 from model_format import load_card
 from tests.conftest import PYTHON, REPO, TINY, run_module, serve
-from training.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_manifest
-from training.config import TrainConfig
-from training.metrics import read_metrics
-from training.replay import buffer_observations
+from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_manifest
+from training.run.config import TrainConfig
+from training.run.metrics import read_metrics
+from training.run.replay import buffer_observations
 from training.train import TrainingRun
 
 VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # timings differ run to run

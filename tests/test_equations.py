@@ -9,10 +9,9 @@ import torch.nn.functional as F
 from torch import distributions as D
 
 from model_format import SamplerSpec, transport_plan
-from training import losses
-from training.agent import TRFPAgent
-from training.config import TrainConfig
-from training.flow import (
+from training.algo import losses
+from training.algo.agent import TRFPAgent
+from training.algo.flow import (
     gradient_cut,
     integrate,
     select_actions,
@@ -22,7 +21,8 @@ from training.flow import (
     step_velocity,
     stochastic_tail,
 )
-from training.networks import FlowActor, TwinCritic, mish
+from training.algo.networks import FlowActor, TwinCritic, mish
+from training.run.config import TrainConfig
 
 torch.manual_seed(0)
 

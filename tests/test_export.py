@@ -13,10 +13,10 @@ import torch
 from model_format import load_card, read_card, transport_plan
 from model_format.runtime import OnnxPolicy
 from tests.conftest import run_module
-from training.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
+from training.algo.flow import score_candidates
 from training.export import build_networks, export_run, parity_gap
-from training.flow import score_candidates
-from training.protocols import EVAL_SEED_OFFSET
+from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
+from training.run.eval_protocols import EVAL_SEED_OFFSET
 
 
 @pytest.fixture(scope="module")
@@ -224,7 +224,7 @@ def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(ti
 
 def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
     """load_onnx_weights is the inverse of export: the loaded networks give the run's outputs."""
-    from training.onnx_graphs import load_onnx_weights
+    from training.algo.onnx_graphs import load_onnx_weights
 
     fields, critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run)[0])
     fresh, fresh_critic = build_networks(load_config(tiny_run), load_checkpoint(tiny_run)[0])
@@ -241,7 +241,7 @@ def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
 
 
 def test_flush_subnormals_zeroes_subnormal_results():
-    from training.numerics import flush_subnormals
+    from training.algo.numerics import flush_subnormals
 
     try:
         flush_subnormals(False)  # an ONNX Runtime session made earlier in this process may have set it

@@ -1,4 +1,4 @@
-"""The compiled Mish kernel (training.kernels) against the eager definition, and its fallback."""
+"""The compiled Mish kernel (training.algo.kernels) against the eager definition, and its fallback."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import REPO
-from training.kernels import compiled_kernels
+from training.algo.kernels import compiled_kernels
 
 
 def reference_mish(x: torch.Tensor) -> torch.Tensor:
@@ -47,7 +47,7 @@ def test_forward_and_backward_match_the_definition(kernel, dtype, tol):
 
 
 def test_the_mish_of_the_networks_uses_it_and_autograd_agrees(kernel):
-    from training.networks import mish
+    from training.algo.networks import mish
 
     x = torch.randn(64, 32, dtype=torch.float64).float().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda v: mish(v.float()).double(), (x.double(),), eps=1e-3, atol=1e-3)
@@ -65,8 +65,8 @@ def test_the_mish_of_the_networks_uses_it_and_autograd_agrees(kernel):
 def test_the_compiled_layer_stacks_equal_the_python_ones(kernel, monkeypatch, precision):
     # mlp_forward and twin_forward run the networks' own ops in C++: outputs and gradients
     # must be bit-equal to the Python loop's, detach included (no critic weight gradient).
-    import training.networks as networks
-    from training.precision import Bf16Copy
+    import training.algo.networks as networks
+    from training.algo.precision import Bf16Copy
 
     torch.manual_seed(0)
     actor, critic = networks.FlowActor(11, 3, (32, 32)), networks.TwinCritic(11, 3, (32, 32))
@@ -102,7 +102,7 @@ def test_the_compiled_layer_stacks_equal_the_python_ones(kernel, monkeypatch, pr
 
 def test_without_the_kernels_one_line_says_so_and_the_networks_still_work():
     script = (
-        "import torch; from training.networks import FlowActor, TwinCritic, mish; x = torch.linspace(-5, 5, 11); "
+        "import torch; from training.algo.networks import FlowActor, TwinCritic, mish; x = torch.linspace(-5, 5, 11); "
         "v, s = FlowActor(4, 2, (8,))(torch.zeros(3, 4), torch.zeros(3, 2), 0.5); "
         "assert v.shape == s.shape == (3, 2) and TwinCritic(4, 2, (8,))(torch.zeros(3, 4), v).shape == (2, 3); "
         "print(float((mish(x) - x * torch.tanh(torch.nn.functional.softplus(x))).abs().max()))"
@@ -126,7 +126,7 @@ def test_a_lock_left_by_a_killed_build_does_not_hang_the_next_load(tmp_path, mon
     # behind. The loader clears it under its own OS lock, which no dead process holds.
     import torch.utils.cpp_extension as cpp_extension
 
-    import training.kernels as kernels
+    import training.algo.kernels as kernels
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     folder = kernels.build_directory("\n".join(p.read_text() for p in kernels.SOURCES))
@@ -149,7 +149,7 @@ def test_a_lock_left_by_a_killed_build_does_not_hang_the_next_load(tmp_path, mon
 
 
 def test_each_version_of_the_source_builds_in_its_own_folder():
-    from training.kernels import build_directory
+    from training.algo.kernels import build_directory
 
     assert build_directory("a") != build_directory("b")
     assert build_directory("a") == build_directory("a")
@@ -158,7 +158,7 @@ def test_each_version_of_the_source_builds_in_its_own_folder():
 def test_each_environment_builds_in_its_own_folder(monkeypatch):
     # torch's build files carry the environment's include paths: a folder shared by two
     # virtual environments was rebuilt at every switch between them.
-    from training.kernels import build_directory
+    from training.algo.kernels import build_directory
 
     here = build_directory("a")
     monkeypatch.setattr(sys, "prefix", "/some/other/venv")

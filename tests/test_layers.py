@@ -20,8 +20,12 @@ FORBIDDEN = {
     "envs": {"torch", "onnxruntime", "training", "service", "clients", "model_format"},
     "service": {"torch", "gymnasium", "training", "clients", "envs", "tools"},
     "training": {"service", "clients", "tools"},
+    # A run's machinery reads and writes run folders without the algorithm (torch only inside
+    # the functions that read or write a checkpoint's state file).
+    "training/run": {"torch", "service", "clients", "tools", "training.algo"},
     "clients": {"torch", "onnxruntime", "training", "service", "tools"},
 }
+LAZY = {"training/run"}  # checked for imports at import time: a function may import torch
 
 
 def test_the_protocol_descriptor_set_is_compiled_from_the_proto(tmp_path):
@@ -34,17 +38,34 @@ def test_the_protocol_descriptor_set_is_compiled_from_the_proto(tmp_path):
     assert out.read_bytes() == DESCRIPTOR_SET.read_bytes(), "protocol/ is stale: run make proto"
 
 
+def _imports(nodes, module_level: bool):
+    """Import statements among ``nodes``: all of them, or those that run at import time
+    (not inside functions, nor under ``if TYPE_CHECKING``)."""
+    for node in nodes:
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            yield node
+        elif not module_level:
+            yield from _imports(ast.iter_child_nodes(node), module_level)
+        elif isinstance(node, ast.If) and not (isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"):
+            yield from _imports([*node.body, *node.orelse], module_level)
+        elif isinstance(node, ast.Try):
+            yield from _imports([*node.body, *node.orelse, *node.finalbody], module_level)
+
+
 def imported_modules(package: str) -> dict[str, set[str]]:
-    """Top-level module names imported by each file of ``package``."""
+    """Modules imported by each file of ``package``, by their first one and two name parts
+    (``training``, ``training.algo``). A package of the lazy rule (``LAZY``) is read for
+    what runs at import time only."""
     found = {}
     for path in sorted((REPO / package).rglob("*.py")):
-        names = set()
-        for node in ast.walk(ast.parse(path.read_text())):
+        modules = []
+        for node in _imports(ast.parse(path.read_text()).body, module_level=package in LAZY):
             if isinstance(node, ast.Import):
-                names |= {alias.name.split(".")[0] for alias in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                names.add(node.module.split(".")[0])
-        found[str(path.relative_to(REPO))] = names
+                modules += [alias.name for alias in node.names]
+            elif node.level == 0 and node.module:
+                modules.append(node.module)
+        parts = [m.split(".") for m in modules]
+        found[str(path.relative_to(REPO))] = {p[0] for p in parts} | {".".join(p[:2]) for p in parts}
     return found
 
 
@@ -71,10 +92,12 @@ def test_a_bad_setting_is_one_line_and_startup_stops():
     assert proc.returncode != 0 and "TRFP_ORT_THREADS" in output and "Traceback" not in output, output
 
 
-def test_evaluation_and_plotting_import_no_torch():
+def test_evaluation_plotting_sweeps_and_run_folders_import_no_torch():
     script = (
         "import sys; sys.modules['torch'] = None\n"
-        "import training.plot, training.evaluate, training.metrics, training.protocols\n"
+        "import training.plot, training.evaluate, training.sweep\n"
+        "import training.run.config, training.run.checkpoint, training.run.replay, training.run.metrics\n"
+        "import training.run.files, training.run.eval_protocols\n"
         "print('ok')"
     )
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)

@@ -1,11 +1,11 @@
-"""training.optim: the direct fused-Adam call is torch's own step, bit for bit."""
+"""training.algo.optim: the direct fused-Adam call is torch's own step, bit for bit."""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-from training.optim import adam, adam_step
+from training.algo.optim import adam, adam_step
 
 
 def _net() -> nn.Module:

@@ -12,15 +12,15 @@ from model_format import SamplerSpec, read_card, transport_plan
 from model_format.runtime import OnnxPolicy
 from tests.conftest import REPO, TINY, run_module
 from tests.test_export import _torch_candidates
-from training.agent import TRFPAgent
-from training.buffer import ReplayBuffer
-from training.checkpoint import load_checkpoint
-from training.config import TrainConfig
-from training.diagnostics import MC_SAMPLES, action_log_densities, action_log_density_samples, diagnostics
+from training.algo.agent import TRFPAgent
+from training.algo.buffer import ReplayBuffer
+from training.algo.diagnostics import MC_SAMPLES, action_log_densities, action_log_density_samples, diagnostics
+from training.algo.flow import integrate, standard_normal_log_prob
+from training.algo.networks import VelocityFields
 from training.export import build_networks
-from training.flow import integrate, standard_normal_log_prob
-from training.metrics import read_metrics
-from training.networks import VelocityFields
+from training.run.checkpoint import load_checkpoint
+from training.run.config import TrainConfig
+from training.run.metrics import read_metrics
 
 
 def _agent(**overrides) -> TRFPAgent:
@@ -132,7 +132,7 @@ def test_mc_log_density_matches_the_known_density_of_a_zero_field():
     # Zero networks: the field is 0 and log-sigma is -1.5 everywhere, so u_K = u0 + sigma eps
     # ~ N(0, (1 + sigma^2) I) (what the Monte Carlo mixture must find), while the surrogate
     # without log N(u0) is the conditional log N(u_K; u0, sigma^2 I).
-    from training.flow import squash_log_det
+    from training.algo.flow import squash_log_det
 
     agent = _agent(surrogate_u0=False)
     with torch.no_grad():
@@ -230,7 +230,7 @@ def test_log_density_samples_average_to_the_logged_diagnostics():
 @pytest.mark.parametrize("deterministic", [True, False])
 def test_separate_model_serves_what_pytorch_samples(separate_run, steps, deterministic):
     run, model = separate_run
-    from training.checkpoint import load_config
+    from training.run.checkpoint import load_config
 
     fields, critic = build_networks(load_config(run), load_checkpoint(run)[0])
     policy = OnnxPolicy(model)

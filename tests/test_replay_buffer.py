@@ -8,7 +8,7 @@ torch.manual_seed(0)
 
 
 def test_replay_buffer_checkpoint_keeps_order_across_capacities():
-    from training.buffer import ReplayBuffer
+    from training.algo.buffer import ReplayBuffer
 
     small = ReplayBuffer(3, 1, 1, torch.device("cpu"))
     for i in range(5):  # wraps: holds 2, 3, 4

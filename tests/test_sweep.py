@@ -10,7 +10,7 @@ import time
 import pytest
 
 from tests.conftest import PYTHON, REPO, run_module
-from training.metrics import read_metrics
+from training.run.metrics import read_metrics
 
 pytest.importorskip("ray")
 
@@ -134,7 +134,7 @@ def test_a_bad_sweep_file_is_refused_before_anything_starts(tmp_path, edit, word
 def test_a_failed_write_leaves_the_old_file_whole(tmp_path, monkeypatch):
     import os
 
-    from training.files import atomic_write_text
+    from training.run.files import atomic_write_text
 
     path = tmp_path / "trial.json"
     atomic_write_text(path, '{"status": "running"}')

@@ -11,9 +11,9 @@ import torch
 
 from envs import make_env, run_episodes
 from tests.conftest import TINY, run_module
-from training.checkpoint import load_checkpoint
-from training.config import TrainConfig
-from training.metrics import read_metrics
+from training.run.checkpoint import load_checkpoint
+from training.run.config import TrainConfig
+from training.run.metrics import read_metrics
 
 VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # timings differ run to run
 
@@ -78,7 +78,7 @@ def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
     # A new run with the default picks bf16 where the CPU multiplies it in hardware.
     auto = tmp_path / "auto"
     run_module("training.train", *TINY, "--steps", "200", "--out", str(auto), check=True)
-    from training.precision import cpu_bf16_matmul
+    from training.algo.precision import cpu_bf16_matmul
 
     expected = "bf16" if cpu_bf16_matmul() else "fp32"
     assert json.loads((auto / "config.json").read_text())["precision"] == expected
@@ -204,8 +204,8 @@ MUJOCO_TASKS = [
 
 @pytest.mark.parametrize("env_id", MUJOCO_TASKS)
 def test_agent_drives_every_mujoco_task_of_the_paper(env_id):
-    from training.agent import TRFPAgent
-    from training.buffer import ReplayBuffer
+    from training.algo.agent import TRFPAgent
+    from training.algo.buffer import ReplayBuffer
 
     env = make_env(env_id, seed=0)
     obs, _ = env.reset(seed=0)

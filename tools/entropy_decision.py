@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from tools.prefix_decision import ONE_STEP_SHARE, final_returns
-from training.config import CONFIG_FILE
-from training.metrics import METRICS_FILE, read_metrics
+from training.run.config import CONFIG_FILE
+from training.run.metrics import METRICS_FILE, read_metrics
 
 ACCOUNTINGS = ("surrogate", "tail")
 PREFIXES = ("shared", "separate")

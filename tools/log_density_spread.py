@@ -3,7 +3,7 @@
     python -m tools.log_density_spread RUN [RUN ...] [--draws 40] [--seed 0]
 
 Each evaluation logs one draw of ``diag/surrogate_log_prob`` and ``diag/mc_log_prob``
-(``training.diagnostics``: MC_STATES replay states, MC_SAMPLES actions each, a mixture of
+(``training.algo.diagnostics``: MC_STATES replay states, MC_SAMPLES actions each, a mixture of
 MC_COMPONENTS components). This repeats that draw ``--draws`` times on a run's checkpoint,
 with fresh states and noise each time, and prints the spread between draws beside the
 per-action Monte Carlo log-densities pooled over all draws: a left tail far below the
@@ -22,11 +22,11 @@ import numpy as np
 import torch
 
 from envs import UsageError
-from training.agent import TRFPAgent
-from training.diagnostics import MC_STATES, action_log_density_samples
+from training.algo.agent import TRFPAgent
+from training.algo.diagnostics import MC_STATES, action_log_density_samples
+from training.algo.numerics import flush_subnormals
 from training.export import load_run
-from training.numerics import flush_subnormals
-from training.replay import buffer_observations
+from training.run.replay import buffer_observations
 
 HEADER = (
     "| run | step | draws | surrogate log p, mean +- std (min, max) | MC log p, mean +- std (min, max) "

@@ -17,7 +17,7 @@ import numpy as np
 
 from envs import Episode, make_env, run_episodes
 from envs.multigoal import BOUND, GOAL_RADIUS, GOALS
-from training.protocols import EVAL_SEED_OFFSET
+from training.run.eval_protocols import EVAL_SEED_OFFSET
 
 
 def trfp_policy(model_dir: Path, steps: int, candidates: int, seed: int):

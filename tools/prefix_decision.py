@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from training.config import CONFIG_FILE
-from training.metrics import METRICS_FILE, read_metrics
+from training.run.config import CONFIG_FILE
+from training.run.metrics import METRICS_FILE, read_metrics
 
 VARIANTS = ("shared", "separate")
 MARGIN = 0.1  # about 5% per task with two tasks

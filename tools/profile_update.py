@@ -17,11 +17,11 @@ from torch.profiler import ProfilerActivity, profile
 
 from envs import make_env
 from tools.train_bench import fill, trfp_update_flops
-from training.agent import TRFPAgent
-from training.buffer import ReplayBuffer
-from training.config import TrainConfig
-from training.numerics import flush_subnormals
-from training.precision import resolve_precision
+from training.algo.agent import TRFPAgent
+from training.algo.buffer import ReplayBuffer
+from training.algo.numerics import flush_subnormals
+from training.algo.precision import resolve_precision
+from training.run.config import TrainConfig
 
 MATMULS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
 

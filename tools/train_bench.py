@@ -23,13 +23,13 @@ import torch
 
 from envs import make_env
 from model_format import ACTOR_FILE, CRITIC_FILE, load_card
-from training.agent import TRFPAgent, build_actors
-from training.buffer import ReplayBuffer
-from training.config import TrainConfig
-from training.flow import gradient_cut
-from training.numerics import flush_subnormals
-from training.onnx_graphs import load_onnx_weights
-from training.precision import cpu_bf16_matmul
+from training.algo.agent import TRFPAgent, build_actors
+from training.algo.buffer import ReplayBuffer
+from training.algo.flow import gradient_cut
+from training.algo.numerics import flush_subnormals
+from training.algo.onnx_graphs import load_onnx_weights
+from training.algo.precision import cpu_bf16_matmul
+from training.run.config import TrainConfig
 
 
 def mlp_macs(sizes: list[int]) -> int:

@@ -32,11 +32,11 @@ import numpy as np
 import torch
 
 from envs import UsageError, make_env, run_episodes
-from training.config import check_flags
-from training.files import atomic_write_bytes, atomic_write_text
-from training.metrics import METRICS_FILE, MetricsCSV, read_metrics, truncate_metrics
-from training.numerics import flush_subnormals
-from training.protocols import EVAL_SEED_OFFSET
+from training.algo.numerics import flush_subnormals
+from training.run.config import check_flags
+from training.run.eval_protocols import EVAL_SEED_OFFSET
+from training.run.files import atomic_write_bytes, atomic_write_text
+from training.run.metrics import METRICS_FILE, MetricsCSV, read_metrics, truncate_metrics
 
 CHECKPOINTS = "checkpoints"  # one complete folder per evaluation step; its state.json is written last
 STATE_FILE = "state.json"
@@ -181,7 +181,7 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
                     (args.out / name).unlink(missing_ok=True)
                 shutil.rmtree(args.out / CHECKPOINTS, ignore_errors=True)  # incomplete steps only
     env, eval_env = make_env(args.env, seed=args.seed), make_env(args.env)
-    flush_subnormals()  # SB3's torch too (training.numerics)
+    flush_subnormals()  # SB3's torch too (training.algo.numerics)
     if args.threads:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -26,9 +26,9 @@ import numpy as np
 
 from envs import UsageError, goal_visits, make_env, run_episodes
 from model_format import CARD_FILE, EvalResult, ModelFolderError, load_card
-from training.config import check_flags
-from training.files import atomic_write_text
-from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
+from training.run.config import check_flags
+from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
+from training.run.files import atomic_write_text
 
 
 def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:

@@ -6,6 +6,14 @@ Writes ``actor.onnx``, ``critic.onnx``, ``policy.onnx`` (plus ``prefix_actor.onn
 separate prefix network) and ``model.json`` (see ``model_format``) into a temporary
 folder and renames it into place, after checking that ONNX Runtime reproduces the
 PyTorch sampler on random inputs.
+
+The trainer writes its snapshots with the same code (``write_snapshots``): at every
+evaluation ``RUN/last/`` is the policy just evaluated and ``RUN/best/`` the one whose
+one-step return (the protocol the product is about) beat every earlier evaluation of the
+run, on its fixed evaluation seeds. Both are complete model folders, so
+``TRFP_MODEL_DIR=RUN uvicorn service.app:app`` serves them as models ``best`` and ``last``
+while the run trains, and either can be copied into ``models/`` as it is. The card's
+``training.snapshot`` says which rule wrote it, at which step, with which return.
 """
 
 from __future__ import annotations
@@ -32,12 +40,19 @@ from model_format import (
     transport_plan,
     write_model_folder,
 )
-from training.agent import build_actors, build_critic, build_sampler
-from training.checkpoint import CONFIG_FILE, Checkpoint, CheckpointError, has_checkpoint, load_checkpoint, load_config
-from training.config import TrainConfig
-from training.flow import score_candidates
-from training.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
-from training.onnx_graphs import actor_model, critic_model, policy_model, prefix_actor_model
+from training.algo.agent import build_actors, build_critic, build_sampler
+from training.algo.flow import score_candidates
+from training.algo.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
+from training.algo.onnx_graphs import actor_model, critic_model, policy_model, prefix_actor_model
+from training.run.checkpoint import (
+    CONFIG_FILE,
+    Checkpoint,
+    CheckpointError,
+    has_checkpoint,
+    load_checkpoint,
+    load_config,
+)
+from training.run.config import TrainConfig
 
 PARITY_TOLERANCE = 1e-5
 TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
@@ -160,6 +175,26 @@ def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> Mode
     """Export ``run_dir`` to the model folder ``out``; returns the written card."""
     config, state = load_run(run_dir, allow_unfinished)
     return export_state(config, state, out)
+
+
+BEST_DIR = "best"
+LAST_DIR = "last"
+
+
+def write_snapshots(run_dir: Path, config: TrainConfig, state: Checkpoint, best: dict | None) -> dict | None:
+    """Write ``last/``, and ``best/`` if this evaluation beats every earlier one.
+
+    ``best`` is ``{"step", "return_mean"}`` of the current ``best/`` (None before the first
+    evaluation); returns the record after this evaluation.
+    """
+    one_step = float(state.last_eval["one_step"]["return_mean"])
+    last = SnapshotInfo(rule="last", step=state.step, one_step_return_mean=one_step)
+    export_state(config, state, run_dir / LAST_DIR, name=config.env, snapshot=last)
+    if best is not None and one_step <= best["return_mean"]:
+        return best
+    chosen = SnapshotInfo(rule="best_one_step", step=state.step, one_step_return_mean=one_step)
+    export_state(config, state, run_dir / BEST_DIR, name=config.env, snapshot=chosen)
+    return {"step": state.step, "return_mean": one_step}
 
 
 def main(argv: list[str] | None = None) -> int:

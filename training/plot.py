@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from model_format import ModelFolderError, read_card
-from training.config import CONFIG_FILE
-from training.metrics import METRICS_FILE, read_metrics
-from training.protocols import PROTOCOLS
+from training.run.config import CONFIG_FILE
+from training.run.eval_protocols import PROTOCOLS
+from training.run.metrics import METRICS_FILE, read_metrics
 
 
 def _label(run: Path) -> str:
@@ -157,7 +157,7 @@ def summary_table(runs: list[Path]) -> str:
     return "\n".join(lines)
 
 
-# The decoupled-prefix diagnostics (training.diagnostics) and alpha, as tabulated.
+# The decoupled-prefix diagnostics (training.algo.diagnostics) and alpha, as tabulated.
 DIAGNOSTICS = (
     ("diag/residual_t0", "residual t=0", "{:.3f}"),
     ("diag/residual_prefix_end", "residual t=(K-L)/K", "{:.3f}"),

@@ -42,9 +42,9 @@ from pathlib import Path
 import tomllib
 
 from envs import UsageError
-from training.config import TrainConfig, check_flags
-from training.files import atomic_write_text
-from training.metrics import read_metrics
+from training.run.config import TrainConfig, check_flags
+from training.run.files import atomic_write_text
+from training.run.metrics import read_metrics
 
 TRIAL_FILE = "trial.json"  # a trial's identity and status, in its folder
 SWEEP_FILE = "sweep-{name}.json"  # the sweep's trials, in the storage folder (sweeps may share one)

@@ -4,11 +4,11 @@
 
 The run folder gets ``config.json``, ``metrics.csv`` (one row per evaluation),
 TensorBoard events in ``tb/``, the servable snapshots ``best/`` and ``last/`` (written at
-every evaluation, ``training.snapshots``) and the portable checkpoint ``checkpoint/``
+every evaluation, ``training.export``) and the portable checkpoint ``checkpoint/``
 (every ``--checkpoint-every`` steps, at the end, and on Ctrl-C or SIGTERM;
-``training.checkpoint``). ``--resume`` continues the run exactly where it stopped, on
+``training.run.checkpoint``). ``--resume`` continues the run exactly where it stopped, on
 this machine or, from a copy of the folder, on another: the replay buffer is regenerated
-from the recorded actions (``training.replay``).
+from the recorded actions (``training.run.replay``).
 """
 
 from __future__ import annotations
@@ -28,9 +28,13 @@ import torch
 from tqdm import tqdm
 
 from envs import UsageError, goal_visits, make_env, run_episodes
-from training.agent import TRFPAgent
-from training.buffer import ReplayBuffer
-from training.checkpoint import (
+from training.algo.agent import TRFPAgent
+from training.algo.buffer import ReplayBuffer
+from training.algo.diagnostics import diagnostics
+from training.algo.numerics import flush_subnormals
+from training.algo.precision import cpu_bf16_matmul, resolve_precision
+from training.export import write_snapshots
+from training.run.checkpoint import (
     CONFIG_FILE,
     ActionLog,
     Checkpoint,
@@ -47,14 +51,10 @@ from training.checkpoint import (
     save_checkpoint,
     save_config,
 )
-from training.config import TrainConfig, add_config_arguments, config_differences, config_from_args
-from training.diagnostics import diagnostics
-from training.metrics import MetricsCSV, truncate_metrics
-from training.numerics import flush_subnormals
-from training.precision import cpu_bf16_matmul, resolve_precision
-from training.protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
-from training.replay import replay
-from training.snapshots import write_snapshots
+from training.run.config import TrainConfig, add_config_arguments, config_differences, config_from_args
+from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
+from training.run.metrics import MetricsCSV, truncate_metrics
+from training.run.replay import replay
 
 
 def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
@@ -153,7 +153,7 @@ class TrainingRun:
                 "much slower); pass --precision fp32 to switch it (recorded in config.json)",
                 file=sys.stderr,
             )
-        flush_subnormals()  # before torch starts its worker threads (training.numerics)
+        flush_subnormals()  # before torch starts its worker threads (training.algo.numerics)
         if config.threads:
             torch.set_num_threads(config.threads)
         self.env = make_env(config.env, seed=config.seed)
@@ -236,7 +236,7 @@ class TrainingRun:
 
     def checkpoint(self, finished: bool) -> None:
         """Write the steps since the last checkpoint as a new chunk, then the state file
-        and the manifest (``training.checkpoint``: a crash leaves the previous one whole)."""
+        and the manifest (``training.run.checkpoint``: a crash leaves the previous one whole)."""
         chunk = self.action_log.flush(checkpoint_dir(self.out), self.act_dim)
         if chunk is not None:
             self.manifest = dataclasses.replace(self.manifest, chunks=[*self.manifest.chunks, chunk])

@@ -11,7 +11,7 @@ import math
 import torch
 
 from model_format import Step
-from training.networks import FlowActor, TwinCritic, VelocityFields
+from training.algo.networks import FlowActor, TwinCritic, VelocityFields
 
 # ``actor`` arguments below take one FlowActor (both fields) or a VelocityFields.
 Fields = FlowActor | VelocityFields

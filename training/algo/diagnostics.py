@@ -24,8 +24,8 @@ import math
 import torch
 
 from model_format import transport_plan
-from training.buffer import Batch
-from training.flow import integrate, squash, squash_log_det, standard_normal_log_prob, step_velocity
+from training.algo.buffer import Batch
+from training.algo.flow import integrate, squash, squash_log_det, standard_normal_log_prob, step_velocity
 
 MC_STATES = 8  # states of the Monte Carlo entropy estimate
 MC_COMPONENTS = 256  # mixture components per state

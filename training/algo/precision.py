@@ -6,7 +6,7 @@ run on. After a backward the twin's gradients go to the masters as fp32; after a
 optimizer (or the critic targets' Polyak) step the twin is refreshed from the masters in
 one foreach copy. This is not autocast: no per-op casts, the weights are cast once per
 step. A network casts its input to bf16 where it starts and its output to fp32 where it
-ends (Mish in between runs through the compiled kernel of ``training.kernels``), so the
+ends (Mish in between runs through the compiled kernel of ``training.algo.kernels``), so the
 time features, the flow states, the log-densities, the Bellman target, the losses and
 alpha stay fp32.
 

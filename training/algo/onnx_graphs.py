@@ -19,7 +19,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from model_format import TIME_TOLERANCE, ModelCard
-from training.networks import LOG_SIGMA_MAX, LOG_SIGMA_MIN, TIME_FREQUENCIES, FlowActor, TwinCritic, VelocityFields
+from training.algo.networks import LOG_SIGMA_MAX, LOG_SIGMA_MIN, TIME_FREQUENCIES, FlowActor, TwinCritic, VelocityFields
 
 OPSET = 18
 FLOAT = TensorProto.FLOAT

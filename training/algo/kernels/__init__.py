@@ -68,7 +68,7 @@ def compiled_kernels() -> ModuleType | None:
     """The compiled kernels, or None where they cannot be built: ``mish_forward(x)``,
     ``mish_backward(x, grad)`` and ``mish_autograd(x)`` (the two as a C++ autograd
     function; fp32, bf16 or fp64 CPU tensors), ``mlp_forward(x, weights, biases)`` and
-    ``twin_forward(x, weights, biases, detach)`` (``training.networks``' layer stacks)."""
+    ``twin_forward(x, weights, biases, detach)`` (``training.algo.networks``' layer stacks)."""
     if "kernels" in _built:
         return _built["kernels"]
     module = None

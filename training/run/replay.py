@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from envs import make_env
-from training.checkpoint import CheckpointError, Manifest, TransitionDigest, load_chunk, load_manifest
+from training.run.checkpoint import CheckpointError, Manifest, TransitionDigest, load_chunk, load_manifest
 
 # (obs, action, reward, next_obs, terminated) of one regenerated transition
 OnTransition = Callable[[np.ndarray, np.ndarray, float, np.ndarray, bool], None]

@@ -10,10 +10,9 @@ import numpy as np
 import torch
 
 from model_format import SamplerSpec, transport_plan
-from training import losses
-from training.buffer import Batch
-from training.config import TrainConfig
-from training.flow import (
+from training.algo import losses
+from training.algo.buffer import Batch
+from training.algo.flow import (
     gradient_cut,
     integrate,
     select_actions,
@@ -22,10 +21,11 @@ from training.flow import (
     standard_normal_log_prob,
     stochastic_tail,
 )
-from training.networks import FlowActor, TwinCritic, VelocityFields
-from training.numerics import one_thread
-from training.optim import adam, adam_step, load_optimizer
-from training.precision import Bf16Copy
+from training.algo.networks import FlowActor, TwinCritic, VelocityFields
+from training.algo.numerics import one_thread
+from training.algo.optim import adam, adam_step, load_optimizer
+from training.algo.precision import Bf16Copy
+from training.run.config import TrainConfig
 
 # Acting calls of at most this many rows (observations x candidates) run on one thread:
 # below it, splitting each small matmul over threads costs more than it saves.
@@ -111,7 +111,7 @@ class TRFPAgent:
         self.alpha_opt = adam([self.log_alpha], config.alpha_lr)
 
         # What the update's forward and backward passes run on: the fp32 modules, or bf16
-        # working copies of them (training.precision); acting, evaluation, diagnostics and
+        # working copies of them (training.algo.precision); acting, evaluation, diagnostics and
         # export use the fp32 modules (``self.modules``). The trainer resolves ``auto``
         # before it builds the agent; an agent built directly with ``auto`` computes in fp32.
         self.modules = Compute(self.fields, self.critic, self.critic_target)
@@ -153,7 +153,7 @@ class TRFPAgent:
     @torch.no_grad()
     def explore(self, obs: np.ndarray) -> np.ndarray:
         """One action from the full stochastic hybrid sampler (acting while training), on
-        one thread (batch 1: ``training.numerics.one_thread``)."""
+        one thread (batch 1: ``training.algo.numerics.one_thread``)."""
         with self._small_work(1):
             obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
             u0 = torch.randn(1, self.act_dim, device=self.device)

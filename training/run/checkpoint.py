@@ -12,7 +12,7 @@ or to sync to object storage, and it grows only by what is new:
                                               ``env.step`` and where episodes ended
 
 The replay buffer itself is not stored. The MuJoCo envs are deterministic, so
-``training.replay`` regenerates every transition by replaying the recorded actions from
+``training.run.replay`` regenerates every transition by replaying the recorded actions from
 the run's seeded first reset. Each chunk keeps a sha256 of the transitions as the run
 stored them, so a resume says whether it reproduced them bit for bit (another CPU, libm
 or MuJoCo build may differ in the last bits; the transitions are still real ones of the
@@ -34,12 +34,15 @@ import platform
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from training.config import CONFIG_FILE, TrainConfig
-from training.files import atomic_write_bytes, atomic_write_text
+from training.run.config import CONFIG_FILE, TrainConfig
+from training.run.files import atomic_write_bytes, atomic_write_text
+
+if TYPE_CHECKING:  # the state file needs torch; the rest of a checkpoint does not
+    import torch
 
 CHECKPOINT_DIR = "checkpoint"
 MANIFEST_FILE = "manifest.json"
@@ -271,6 +274,8 @@ def save_checkpoint(run_dir: Path, state: Checkpoint, manifest: Manifest) -> Man
     ``manifest`` carries the chunks (already written by ``ActionLog.flush``); its state
     fields are filled in here. Returns the manifest as written.
     """
+    import torch
+
     folder = checkpoint_dir(run_dir)
     folder.mkdir(parents=True, exist_ok=True)
     blob = io.BytesIO()
@@ -319,6 +324,8 @@ def _read_checked(path: Path, sha256: str, what: str) -> bytes:
 def load_checkpoint(run_dir: Path, map_location: str | torch.device = "cpu") -> tuple[Checkpoint, Manifest]:
     """The state file and manifest of a run folder, hashes checked (chunks are checked as
     ``load_chunk`` reads them)."""
+    import torch
+
     manifest = load_manifest(run_dir)
     path = checkpoint_dir(run_dir) / manifest.state_file
     data = _read_checked(path, manifest.state_sha256, "the state file")

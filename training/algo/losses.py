@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from training.networks import FlowActor, TwinCritic
+from training.algo.networks import FlowActor, TwinCritic
 
 
 def soft_bellman_target(

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.kernels import compiled_kernels
+from training.algo.kernels import compiled_kernels
 
 # Log-sigma of the stochastic tail is squashed smoothly into this range (SAC-family code).
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = -5.0, 2.0
