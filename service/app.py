@@ -20,6 +20,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from model_format.version import VERSION
 from service.batching import Batcher
 from service.core import ActingCore
 from service.errors import ServiceError, error_body, http_status
@@ -142,7 +143,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(
         title="trfp policy service",
         description="One-step flow policies (TRFP) served with ONNX Runtime.",
-        version="0.1.0",
+        version=VERSION,
         lifespan=lifespan,
         responses={422: {"model": ErrorBody}},
     )

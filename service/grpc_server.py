@@ -22,6 +22,7 @@ from collections.abc import Awaitable, Callable
 import grpc
 import numpy as np
 
+from model_format.version import VERSION
 from protocol import SERVICE_NAME, method_path, oip
 from service.auth import is_public, key_matches
 from service.core import ActingCore
@@ -164,7 +165,7 @@ class InferenceServicer:
 
     async def ServerMetadata(self, request, context):  # noqa: N802
         """Server name and version."""
-        return oip.ServerMetadataResponse(name="trfp", version="0.1.0")
+        return oip.ServerMetadataResponse(name="trfp", version=VERSION)
 
     async def ModelReady(self, request, context):  # noqa: N802
         """Whether the named model is loaded (an unknown one is not ready)."""

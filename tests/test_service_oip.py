@@ -138,3 +138,11 @@ def test_json_without_a_content_type_and_unknown_outputs(client):
     assert r.status_code == 422 and "outputs.0.name" in r.json()["error"]
     r = client.post(f"/v2/models/{MODEL}/infer", content=b"{not json")
     assert r.status_code == 422
+
+
+def test_server_metadata_and_openapi_report_the_installed_version(client):
+    from importlib.metadata import version
+
+    expected = version("trfp")
+    assert client.get("/v2").json()["version"] == expected
+    assert client.get("/openapi.json").json()["info"]["version"] == expected

@@ -23,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
 
+from model_format.version import VERSION
 from service.core import ActingCore
 from service.errors import InvalidInput
 from service.schemas import ErrorBody, inline_refs
@@ -105,7 +106,7 @@ router = APIRouter(prefix="/v2", tags=["open inference protocol v2"])
 @router.get("")
 def server_metadata() -> dict:
     """Server name and version."""
-    return {"name": "trfp", "version": "0.1.0", "extensions": []}
+    return {"name": "trfp", "version": VERSION, "extensions": []}
 
 
 @router.get("/health/live")
