@@ -6,8 +6,9 @@ SERVE_VENV ?= .venv-serve
 TORCH ?= torch==2.13.0
 HOST ?= 127.0.0.1
 PORT ?= 8000
+DOCS_PORT ?= 8080
 
-.PHONY: serve test lint setup setup-serve clean proto
+.PHONY: serve test docs lint setup setup-serve clean proto
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,11 +30,17 @@ setup-serve: $(SERVE_VENV)/.installed
 serve: $(SERVE_VENV)/.installed
 	$(SERVE_VENV)/bin/uvicorn service.app:app --host $(HOST) --port $(PORT) --timeout-keep-alive 5
 
-## Run the test suite; pytest's "no tests collected" (exit 5) is a failure.
+## Run the test suite; pytest's "no tests collected" (exit 5) is a failure. The docs site
+## is built strictly: a broken link or a page missing from the nav fails.
 test: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
 	$(VENV)/bin/pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+## Serve the docs site with live reload on http://$(HOST):$(DOCS_PORT).
+docs: $(VENV)/.installed
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve --dev-addr $(HOST):$(DOCS_PORT)
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
@@ -45,4 +52,4 @@ proto: $(VENV)/.installed
 		protocol/grpc_predict_v2.proto
 
 clean:
-	rm -rf $(VENV) $(SERVE_VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(SERVE_VENV) .pytest_cache .ruff_cache site

@@ -5,7 +5,7 @@
 Reads each run's ``config.json`` and ``metrics.csv``: TRFP runs of ``shared`` and
 ``separate`` prefix networks (the entropy ablation, ``--no-surrogate-u0``, and MultiGoal-v0
 are left out) and SB3 SAC runs (``training.baselines``) on the same tasks. Applies the
-rule fixed in docs/results.md before the last trials finished:
+rule fixed in docs/results/decoupled-prefix.md before the last trials finished:
 
 - a variant's score is the sum over tasks of its mean one-step return (the given seeds, at
   the given step) divided by the mean of the two variants' means on that task;

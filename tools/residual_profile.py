@@ -8,7 +8,7 @@ gives Eq. lfm's residual ``|| v(s, x_t, t) - (u_tg - u0) ||^2`` of each field at
 prefix's step times and at t = (K-L)/K, and how far the prefix's own end state u_cut lies
 from the straight line's point x_{(K-L)/K} (0 for a perfectly straight prefix). With a
 shared network both fields are the same and the columns agree. It answers where in t a
-separate v_ode stops fitting its target (docs/results.md, the decoupled prefix).
+separate v_ode stops fitting its target (docs/results/decoupled-prefix.md).
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ def one_thread() -> Iterator[None]:
     For batch-1 work (acting while training, one evaluation state): splitting a tiny
     matmul over threads costs a wake-up and a barrier per op. Measured with Hopper-v5's
     stochastic sampler at batch 1 on 2 threads: 5.3 ms per action against 0.9 ms on one,
-    and 22 ms when other processes hold the cores (tools.train_bench, docs/throughput.md).
+    and 22 ms when other processes hold the cores (tools.train_bench, docs/benchmarks.md).
     """
     threads = torch.get_num_threads()
     if threads == 1:

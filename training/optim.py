@@ -6,7 +6,7 @@ v_ode), and ``torch.optim.Adam.step`` spends Python time around the fused kernel
 (grouping tensors by device and dtype, hooks, state checks). ``adam_step`` makes the same
 kernel call on the optimizer's own state: same update, same rounding, and the state dict
 is torch's own, so checkpoints load either way. Measured on a one-thread bf16 Hopper-v5
-update: 21.24 -> 20.58 ms (docs/throughput.md).
+update: 21.24 -> 20.58 ms (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch
 def adam(params, lr: float) -> torch.optim.Adam:
     """Adam with PyTorch's fused kernel (one pass over all parameters): on CPU, where the
     default is a per-parameter loop of ~15 ops each, it cut a Hopper-v5 update from 24.5
-    to 22.1 ms (docs/throughput.md). Same update rule, same state, other rounding."""
+    to 22.1 ms (docs/benchmarks.md). Same update rule, same state, other rounding."""
     params = list(params)
     fused = all(p.device.type in ("cpu", "cuda") for p in params)
     return torch.optim.Adam(params, lr=lr, fused=fused or None)

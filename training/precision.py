@@ -14,7 +14,7 @@ bf16 pays only where the CPU multiplies bf16 in hardware (AMX or AVX512-BF16: ma
 ~4x the fp32 rate on 512x256 layers here); elsewhere ``auto``, the default, keeps fp32.
 It is the default there because it learned as fp32 does on InvertedPendulum-v5 and on
 Hopper-v5 (2 seeds at 100K inside fp32's seed spread) at 1.4-1.5x fp32's env steps/s on
-one thread (docs/throughput.md). On CUDA ``auto`` keeps fp32: not measured there.
+one thread (docs/benchmarks.md). On CUDA ``auto`` keeps fp32: not measured there.
 """
 
 from __future__ import annotations
