@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the trials of a queue file, JOBS at a time (default 2: one torch thread each on
-# this 2-core machine), each with its log in runs/logs/. Every line is one resumable
+# a 2-core machine), each with its log in runs/logs/. Every line is one resumable
 # command, so running the same queue again continues unfinished trials and skips
 # finished ones (training.train --resume; training.baselines --resume).
 #
