@@ -16,7 +16,6 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
 from tests.conftest import PYTHON, REPO
 
@@ -84,7 +83,17 @@ MODULES = sorted({m for _, line in COMMANDS for m in MODULE.findall(line)})
 SCRIPTS = sorted({s for _, line in COMMANDS for s in SCRIPT.findall(line)})
 CONSOLES = sorted({c for _, line in COMMANDS for c in CONSOLE.findall(line)})
 TARGETS = sorted({t for _, line in COMMANDS for t in MAKE.findall(line)})
-ENTRY_POINTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+
+
+def console_scripts(pyproject: str) -> dict[str, str]:
+    """``[project.scripts]`` of pyproject.toml: name -> ``module:function`` (read without
+    tomllib, which Python 3.10 lacks)."""
+    section = re.search(r"^\[project\.scripts\]\n(.*?)(?=^\[|\Z)", pyproject, re.S | re.M)
+    assert section, "pyproject.toml has no [project.scripts]"
+    return dict(re.findall(r'^([\w-]+)\s*=\s*"([\w.]+:\w+)"', section.group(1), re.M))
+
+
+ENTRY_POINTS = console_scripts((REPO / "pyproject.toml").read_text())
 
 
 # Runs each ``--help`` as the command would (``-m``: the module as ``__main__``; a script by
