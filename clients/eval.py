@@ -22,7 +22,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import numpy as np
 
 from clients.remote import RemotePolicy, RemotePolicyError
-from envs import UsageError, goal_visits
+from envs import UsageError, summarize
 
 
 def make_env(env_id: str, num_envs: int, record_video: Path | None):
@@ -83,6 +83,10 @@ def evaluate(args: argparse.Namespace) -> dict:
             card, nfe, served = policy.card, policy.nfe, policy.served
     finally:
         env.close()
+    spec = getattr(env, "spec", None)  # a vector env may have none
+    time_limit = spec.max_episode_steps if spec else None
+    multigoal = args.env == "MultiGoal-v0"
+    result = summarize(results, served["steps"], served["candidates"], args.seed, time_limit, multigoal)
     returns = np.array([r.ret for r in results])
     lengths = np.array([r.length for r in results])
     summary = {
@@ -96,8 +100,9 @@ def evaluate(args: argparse.Namespace) -> dict:
         "candidates": served["candidates"],
         "deterministic": not args.stochastic,
         "nfe": nfe,
-        "return_mean": float(returns.mean()),
-        "return_std": float(returns.std()),
+        "return_mean": result["return_mean"],
+        "return_std": result["return_std"],
+        "full_length": result["full_length"],
         "length_mean": float(lengths.mean()),
         "returns": returns.round(3).tolist(),
         "lengths": lengths.tolist(),
@@ -105,8 +110,8 @@ def evaluate(args: argparse.Namespace) -> dict:
         "latency_ms_p50": float(np.percentile(latencies_ms, 50)),
         "latency_ms_p99": float(np.percentile(latencies_ms, 99)),
     }
-    if args.env == "MultiGoal-v0":
-        summary["goals_reached"] = goal_visits(results)
+    if result["goals"] is not None:
+        summary["goals_reached"] = result["goals"]
     if args.record_video is not None:
         summary["videos"] = sorted(str(p) for p in args.record_video.glob("*.mp4"))
     return summary

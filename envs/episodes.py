@@ -20,6 +20,31 @@ class Episode:
     positions: np.ndarray | None = None  # the visited observations, when kept
 
 
+def summarize(
+    episodes: list[Episode],
+    steps: int,
+    candidates: int,
+    first_env_seed: int,
+    time_limit: int | None,
+    count_goals: bool,
+) -> dict:
+    """The evaluation summary of ``episodes``, keyed as ``model_format.EvalResult``'s fields:
+    return mean and std, the share reaching the env's ``time_limit`` (None without one),
+    and the goal visits when ``count_goals`` (MultiGoal-v0). The trainer, offline
+    evaluation, the SAC baseline and the client all summarize with it."""
+    returns = np.array([e.ret for e in episodes])
+    return {
+        "steps": steps,
+        "candidates": candidates,
+        "episodes": len(episodes),
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "full_length": float(np.mean([e.length >= time_limit for e in episodes])) if time_limit else None,
+        "first_env_seed": first_env_seed,
+        "goals": goal_visits(episodes) if count_goals else None,
+    }
+
+
 def goal_visits(episodes: list[Episode]) -> dict[str, int]:
     """MultiGoal-v0: how many episodes ended at each goal ("0"-"3") and at none ("none")."""
     counts = Counter(e.goal for e in episodes)

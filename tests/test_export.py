@@ -204,8 +204,8 @@ def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(ti
         result, row = after.eval[protocol], rows[(k, 4)]
         assert (result.steps, result.candidates, result.episodes) == (k, 4, 3)
         assert (result.return_mean, result.return_std, result.full_length) == (
-            row["mean"],
-            row["std"],
+            row["return_mean"],
+            row["return_std"],
             row["full_length"],
         )
         assert result.first_env_seed == 1000 + EVAL_SEED_OFFSET
@@ -214,7 +214,7 @@ def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(ti
     assert {name: (model / name).read_bytes() for name in before.files} == onnx
     # The same grid with the card's seeds gives the same numbers: the record is the evaluation.
     again = json.loads(run_module("training.evaluate", str(model), *args, "--json", check=True).stdout)
-    assert again[0]["mean"] == after.eval["standard"].return_mean
+    assert again[0]["return_mean"] == after.eval["standard"].return_mean
     # A grid without one protocol is refused before it runs, and the card is untouched.
     card_bytes = (model / "model.json").read_bytes()
     bad = run_module("training.evaluate", str(model), "--steps", "4", "--candidates", "4", "--record")

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs import UsageError, make_env, run_episodes
+from envs import UsageError, make_env, run_episodes, summarize
 from training.algo.numerics import flush_subnormals
 from training.run.config import check_flags
 from training.run.eval_protocols import EVAL_SEED_OFFSET
@@ -207,17 +207,17 @@ def train_sac(args: argparse.Namespace, command: str) -> dict:
                     args.eval_episodes,
                     seed=args.seed + EVAL_SEED_OFFSET,
                 )
-                returns = np.array([e.ret for e in episodes])
                 time_limit = eval_env.spec.max_episode_steps if eval_env.spec else None
+                result = summarize(episodes, 1, 1, args.seed + EVAL_SEED_OFFSET, time_limit, count_goals=False)
                 row = {
                     "step": step,
                     "perf/wall_time_s": round(now - started, 1),
                     "perf/env_steps_per_s": round(sps, 2),
-                    "eval/return_mean": float(returns.mean()),
-                    "eval/return_std": float(returns.std()),
+                    "eval/return_mean": result["return_mean"],
+                    "eval/return_std": result["return_std"],
                 }
-                if time_limit:
-                    row["eval/full_length"] = float(np.mean([e.length >= time_limit for e in episodes]))
+                if result["full_length"] is not None:
+                    row["eval/full_length"] = result["full_length"]
                 metrics.write(row)
                 last["result"] = row
                 print(f"step {step}: return {row['eval/return_mean']:.1f} +- {row['eval/return_std']:.1f}", flush=True)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs import UsageError, goal_visits, make_env, run_episodes
+from envs import UsageError, make_env, run_episodes, summarize
 from model_format import CARD_FILE, EvalResult, ModelFolderError, load_card
 from training.run.config import check_flags
 from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
@@ -32,7 +32,8 @@ from training.run.files import atomic_write_text
 
 
 def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:
-    """Return mean/std per (K, N), each over the same ``episodes`` seeds."""
+    """One row per (K, N), each over the same ``episodes`` seeds: its NFE per action and
+    ``envs.summarize``'s fields (``model_format.EvalResult``'s)."""
     from model_format.runtime import OnnxPolicy
 
     policy = OnnxPolicy(folder)
@@ -47,13 +48,9 @@ def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episode
                 return policy.act(obs[None].astype(np.float32), k, n, True, int(rng.integers(2**31))).actions[0]
 
             results = run_episodes(env, act, episodes, seed + EVAL_SEED_OFFSET)
-            returns = np.array([r.ret for r in results])
             nfe = policy.act(np.zeros((1, policy.card.obs_dim), np.float32), k, n).nfe
-            row = {"steps": k, "candidates": n, "nfe": nfe, "mean": float(returns.mean()), "std": float(returns.std())}
-            row["full_length"] = float(np.mean([r.length >= max_steps for r in results])) if max_steps else None
-            if any(r.goal >= 0 for r in results) or policy.card.env_id == "MultiGoal-v0":
-                row["goals"] = goal_visits(results)
-            rows.append(row)
+            count_goals = policy.card.env_id == "MultiGoal-v0"
+            rows.append({"nfe": nfe} | summarize(results, k, n, seed + EVAL_SEED_OFFSET, max_steps, count_goals))
     env.close()
     return rows
 
@@ -83,16 +80,7 @@ def record(
     recorded = {}
     for protocol, (k, n) in cells.items():
         row = next(r for r in rows if (r["steps"], r["candidates"]) == (k, n))
-        recorded[protocol] = EvalResult(
-            steps=k,
-            candidates=n,
-            episodes=episodes,
-            return_mean=row["mean"],
-            return_std=row["std"],
-            full_length=row["full_length"],
-            first_env_seed=seed + EVAL_SEED_OFFSET,
-            goals=row.get("goals"),
-        )
+        recorded[protocol] = EvalResult(**{name: row[name] for name in EvalResult.model_fields})
     updated = card.model_copy(update={"eval": card.eval | recorded})
     atomic_write_text(folder / CARD_FILE, updated.model_dump_json(indent=2) + "\n")
     return recorded
@@ -129,10 +117,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"{args.model} over {args.episodes} episodes (tail dropped)")
     for r in rows:
-        line = f"  K={r['steps']} N={r['candidates']:<3} NFE {r['nfe']:<4} return {r['mean']:.1f} +- {r['std']:.1f}"
+        line = f"  K={r['steps']} N={r['candidates']:<3} NFE {r['nfe']:<4} return {r['return_mean']:.1f}"
+        line += f" +- {r['return_std']:.1f}"
         if r["full_length"] is not None:
             line += f", {100 * r['full_length']:.0f}% of episodes reach the time limit"
-        if "goals" in r:
+        if r["goals"] is not None:
             line += ", goals " + " ".join(f"{g}:{c}" for g, c in r["goals"].items())
         print(line)
     for protocol, result in recorded.items():

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs import UsageError, goal_visits, make_env, run_episodes
+from envs import UsageError, make_env, run_episodes, summarize
 from training.algo.agent import TRFPAgent
 from training.algo.buffer import ReplayBuffer
 from training.algo.diagnostics import diagnostics
@@ -64,24 +64,13 @@ def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
     time_limit = env.spec.max_episode_steps if env.spec else None
     for protocol in PROTOCOLS:
         n_steps = protocol_steps(config.flow_steps, protocol)
+        first_seed = config.seed + EVAL_SEED_OFFSET
         episodes = run_episodes(
-            env,
-            lambda obs, k=n_steps: agent.act(obs, k, config.eval_candidates),
-            config.eval_episodes,
-            seed=config.seed + EVAL_SEED_OFFSET,
+            env, lambda obs, k=n_steps: agent.act(obs, k, config.eval_candidates), config.eval_episodes, first_seed
         )
-        returns = np.array([e.ret for e in episodes])
-        results[protocol] = {
-            "steps": n_steps,
-            "candidates": config.eval_candidates,
-            "episodes": len(episodes),
-            "return_mean": float(returns.mean()),
-            "return_std": float(returns.std()),
-            "full_length": float(np.mean([e.length >= time_limit for e in episodes])) if time_limit else None,
-            "first_env_seed": config.seed + EVAL_SEED_OFFSET,
-        }
-        if config.env == "MultiGoal-v0":  # the paper's multimodality check: which goals are reached
-            results[protocol]["goals"] = goal_visits(episodes)
+        # MultiGoal-v0 is the paper's multimodality check: which goals are reached
+        count_goals = config.env == "MultiGoal-v0"
+        results[protocol] = summarize(episodes, n_steps, config.eval_candidates, first_seed, time_limit, count_goals)
     return results
 
 
@@ -293,7 +282,7 @@ class TrainingRun:
             row[f"eval/{protocol}_return_std"] = result["return_std"]
             if result["full_length"] is not None:
                 row[f"eval/{protocol}_full_length"] = result["full_length"]
-            for goal, visits in result.get("goals", {}).items():
+            for goal, visits in (result["goals"] or {}).items():
                 row[f"eval/{protocol}_goals_{goal}"] = visits
         row.update({k: float(v) for k, v in self.latest.items()})
         if self.buffer.size >= self.config.batch_size:
