@@ -25,19 +25,18 @@ from clients.remote import RemotePolicy, RemotePolicyError
 from envs import UsageError, summarize
 
 
-def make_env(env_id: str, num_envs: int, record_video: Path | None):
+def make_eval_env(env_id: str, num_envs: int, record_video: Path | None):
     """The env (or vector env) to evaluate on (``envs.make_env``: clear errors for bad ids)."""
     import gymnasium as gym
 
-    from envs import make_env as make_checked_env
-    from envs import make_vector_env
+    from envs import make_env, make_vector_env
 
     if num_envs > 1:
         return make_vector_env(env_id, num_envs)
     if record_video is None:
-        return make_checked_env(env_id)
+        return make_env(env_id)
     try:
-        env = make_checked_env(env_id, render_mode="rgb_array")
+        env = make_env(env_id, render_mode="rgb_array")
     except UsageError as exc:
         raise UsageError(f"{exc}; drop --record-video") from None
     try:  # headless machines may lack OpenGL: find out before any episode runs
@@ -52,13 +51,13 @@ def make_env(env_id: str, num_envs: int, record_video: Path | None):
     return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
 
 
-def evaluate(args: argparse.Namespace) -> dict:
+def evaluate_served_policy(args: argparse.Namespace) -> dict:
     """Run the episodes and summarise them."""
     from tqdm import tqdm
 
     from clients.rollout import run_episodes, run_vector_episodes
 
-    env = make_env(args.env, args.num_envs, args.record_video)
+    env = make_eval_env(args.env, args.num_envs, args.record_video)
     try:
         with RemotePolicy(
             args.url,
@@ -184,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.num_envs > 1:
                 raise UsageError("--record-video works with --num-envs 1")
             os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
-        summary = evaluate(args)
+        summary = evaluate_served_policy(args)
     except (UsageError, RemotePolicyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

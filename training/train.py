@@ -57,7 +57,7 @@ from training.run.metrics import MetricsCSV, truncate_metrics
 from training.run.replay import replay
 
 
-def evaluate(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
+def evaluate_protocols(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
     """Both protocols on the same episode seeds; returns per-protocol statistics (with the
     share of episodes that reach the env's time limit, where it has one)."""
     results = {}
@@ -276,7 +276,7 @@ class TrainingRun:
         self.window = (self.step, self.updates, now)
         if self.recent_returns:
             row["train/return"] = float(np.mean(self.recent_returns))
-        self.last_eval = evaluate(self.agent, self.eval_env, self.config)
+        self.last_eval = evaluate_protocols(self.agent, self.eval_env, self.config)
         for protocol, result in self.last_eval.items():
             row[f"eval/{protocol}_return_mean"] = result["return_mean"]
             row[f"eval/{protocol}_return_std"] = result["return_std"]
