@@ -208,7 +208,9 @@ def test_a_kill_mid_snapshot_leaves_a_servable_folder(tiny_run, tmp_path):
     rng = np.random.default_rng(0)
     for _ in range(5):
         proc = subprocess.Popen([PYTHON, "-c", writer, str(tiny_run / "last"), str(dest)], cwd=REPO)
-        time.sleep(1.0 + rng.uniform(0, 0.5))  # past interpreter start: mid-write of some folder
+        deadline = time.time() + 1.0 + rng.uniform(0, 0.5)  # past interpreter start: mid-write of some folder
+        while time.time() < deadline:  # a reader meanwhile always finds a whole folder
+            load_card(dest)
         proc.kill()
         proc.wait()
         assert load_card(dest).name.startswith(("v", "MultiGoal")), "the folder must be whole"
@@ -220,3 +222,13 @@ def test_resume_before_any_checkpoint_starts_the_run(tmp_path):
     out = tmp_path / "run"
     run_module("training.train", *TINY, "--steps", "200", "--out", str(out), "--resume", check=True)
     assert load_manifest(out).step == 200
+
+
+def test_folders_are_swapped_in_one_atomic_step(tmp_path):
+    from model_format.card import _exchange
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "which").write_text("a"), (b / "which").write_text("b")
+    assert _exchange(a, b), "renameat2(RENAME_EXCHANGE) is missing here: a reader may see no folder"
+    assert ((a / "which").read_text(), (b / "which").read_text()) == ("b", "a")
