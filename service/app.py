@@ -22,6 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.batching import Batcher
 from service.core import ActingCore
+from service.drain import Drain
 from service.errors import ServiceError, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
 from service.middleware import AccessGate, BodyLimit, Metrics
@@ -133,11 +134,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.grpc_port is not None:
             limit = body_limit(settings, registry)
             grpc_server = await start_grpc_server(core, settings.grpc_host, settings.grpc_port, limit)
+        drain = Drain(core, settings.drain_delay_s, settings.drain_timeout_s, grpc_server)
+        drain.install()  # SIGTERM: readiness fails, then the ports close, then in-flight work finishes
         try:
             yield
         finally:
-            if grpc_server is not None:
-                await grpc_server.stop(grace=2)
+            await drain.close()
 
     app = FastAPI(
         title="trfp policy service",
@@ -151,7 +153,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimit, limit=lambda: body_limit(settings, core().registry if core() else None))
     key = settings.api_key.get_secret_value() if settings.api_key else None
     app.add_middleware(AccessGate, api_key=key, public_paths=settings.public_paths)  # before any body is read
-    app.add_middleware(Metrics, instance=settings.instance)  # outermost: counts every answer, 401s and 413s too
+    draining = lambda: core() is not None and core().draining
+    app.add_middleware(Metrics, instance=settings.instance, closing=draining)  # outermost: counts 401s and 413s too
     install_error_handlers(app)
     for router in (act.router, oip.router, health.router, models.router):  # /act first: the hot route
         app.include_router(router)

@@ -41,11 +41,21 @@ class ActingCore:
 
     def __init__(self, settings: Settings, registry: ModelRegistry, batcher: Batcher | None):
         self.settings, self.registry, self.batcher = settings, registry, batcher
+        # Set by the SIGTERM handler (service.drain): readiness fails while the work in flight finishes.
+        self.draining = False
         # Heavy calls (worker threads) run at most this many at once: cheap requests and
         # health checks keep a core while the heaviest allowed request runs.
         self.heavy = asyncio.Semaphore(settings.heavy_concurrency)
         if batcher is not None:
             batcher.heavy = self.heavy
+
+    def not_ready(self) -> str | None:
+        """Why this replica should get no new work (draining, or no model loaded); None when ready."""
+        if self.draining:
+            return "shutting down: finishing the requests in flight"
+        if not self.registry.models:
+            return "no model is loaded"
+        return None
 
     def authenticate(self, api_key: str | None, authorization: str | None = None) -> None:
         """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time.

@@ -159,8 +159,8 @@ class InferenceServicer:
         return oip.ServerLiveResponse(live=True)
 
     async def ServerReady(self, request, context):  # noqa: N802
-        """Ready once a model is loaded."""
-        return oip.ServerReadyResponse(ready=bool(self.core.registry.models))
+        """Ready once a model is loaded, until SIGTERM (not ready while draining)."""
+        return oip.ServerReadyResponse(ready=self.core.not_ready() is None)
 
     async def ServerMetadata(self, request, context):  # noqa: N802
         """Server name and version."""

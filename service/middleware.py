@@ -120,10 +120,12 @@ class Metrics:
     """Counts requests by route template and status, times them, and writes one JSON
     access-log line per request with its request id (``X-Request-Id``, taken from the
     request or made here, and sent back); adds ``X-Trfp-Instance`` to every response, so
-    replicas behind a balancer are told apart. Outermost: 401s and 413s are counted too."""
+    replicas behind a balancer are told apart, and ``Connection: close`` while ``closing()``
+    (a draining replica: keep-alive clients reconnect elsewhere before its port closes).
+    Outermost: 401s and 413s are counted too."""
 
-    def __init__(self, app, instance: str):
-        self.app, self.instance = app, (b"x-trfp-instance", instance.encode())
+    def __init__(self, app, instance: str, closing: Callable[[], bool] = lambda: False):
+        self.app, self.instance, self.closing = app, (b"x-trfp-instance", instance.encode()), closing
         # Request ids: a random per-process prefix and a counter, 32 hex digits like a
         # uuid4 but without a urandom call per request.
         self.id_prefix, self.ids = os.urandom(8).hex(), itertools.count()
@@ -143,6 +145,8 @@ class Metrics:
             if event["type"] == "http.response.start":
                 status = event["status"]
                 event["headers"] = [*event.get("headers", ()), (b"x-request-id", request_id), self.instance]
+                if self.closing():
+                    event["headers"].append((b"connection", b"close"))
             await send(event)
 
         try:

@@ -42,6 +42,21 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(
         10.0, gt=0, description="a request still computing after this long is answered 504 and its work dropped"
     )
+    drain_delay_s: float = Field(
+        2.0,
+        ge=0,
+        le=300,
+        description="after SIGTERM, keep serving this long with readiness failing (/readyz 503) so that balancers "
+        "and orchestrators stop sending here, before the port closes (Kubernetes' preStop delay)",
+    )
+    drain_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="once the port is closed after SIGTERM, the most time left for requests in flight (HTTP and "
+        "gRPC) to finish before the process exits; at least TRFP_REQUEST_TIMEOUT_S lets every accepted request "
+        "get its answer",
+    )
     heavy_concurrency: int = Field(
         1, ge=1, description="calls of more than 64 actor evaluations running at once (others wait their turn)"
     )

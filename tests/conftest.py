@@ -123,14 +123,26 @@ def serve(model_dir: Path, http: str = "auto", **env: str) -> Iterator[str]:
 
     ``http`` picks uvicorn's HTTP parser (``h11``, ``httptools``, or ``auto``).
     """
+    with server_process(model_dir, http, **env) as (url, _proc):
+        yield url
+
+
+@contextlib.contextmanager
+def server_process(
+    model_dir: Path, http: str = "auto", log: Path | None = None, **env: str
+) -> Iterator[tuple[str, subprocess.Popen]]:
+    """``serve``, yielding the URL and the process (for tests that signal it); ``log``
+    receives its output. Test servers stop at once on SIGTERM (``TRFP_DRAIN_DELAY_S`` 0)
+    unless ``env`` says otherwise."""
     port = free_port()
-    environ = os.environ | {"TRFP_MODEL_DIR": str(model_dir)} | env
+    environ = os.environ | {"TRFP_MODEL_DIR": str(model_dir), "TRFP_DRAIN_DELAY_S": "0"} | env
+    output = open(log, "wb") if log is not None else subprocess.DEVNULL  # closed below
     proc = subprocess.Popen(
         [PYTHON, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port", str(port), "--http", http],
         cwd=REPO,
         env=environ,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stdout=output,
+        stderr=subprocess.STDOUT if log is not None else subprocess.DEVNULL,
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -144,7 +156,10 @@ def serve(model_dir: Path, http: str = "auto", **env: str) -> Iterator[str]:
             if time.time() > deadline or proc.poll() is not None:
                 raise AssertionError("the server did not become ready")
             time.sleep(0.2)
-        yield url
+        yield url, proc
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+        if proc.poll() is None:
+            proc.terminate()
+        proc.wait(timeout=30)
+        if log is not None:
+            output.close()

@@ -20,11 +20,12 @@ def healthz() -> dict:
 
 @router.get("/readyz", responses={503: {"model": ErrorBody}})
 def readyz(request: Request):
-    """Readiness: at least one model is loaded."""
-    registry = request.app.state.core.registry
-    if not registry.models:
-        return JSONResponse(status_code=503, content={"error": "no model is loaded", "detail": []})
-    return {"status": "ready", "models": sorted(registry.models)}
+    """Readiness: at least one model is loaded, and no SIGTERM received (503 while draining)."""
+    core = request.app.state.core
+    reason = core.not_ready()
+    if reason is not None:
+        return JSONResponse(status_code=503, content={"error": reason, "detail": []})
+    return {"status": "ready", "models": sorted(core.registry.models)}
 
 
 @router.get("/metrics", response_class=Response)

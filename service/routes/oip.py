@@ -116,9 +116,10 @@ def live() -> dict:
 
 @router.get("/health/ready", responses={503: {"model": ErrorBody}})
 def ready(request: Request):
-    """Ready once a model is loaded."""
-    if not _core(request).registry.models:
-        return JSONResponse(status_code=503, content={"ready": False, "error": "no model is loaded"})
+    """Ready once a model is loaded, until SIGTERM (503 while draining)."""
+    reason = _core(request).not_ready()
+    if reason is not None:
+        return JSONResponse(status_code=503, content={"ready": False, "error": reason})
     return {"ready": True}
 
 
