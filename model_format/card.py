@@ -205,13 +205,22 @@ def card_fingerprint(folder: Path | str) -> str:
 
 def read_card(folder: Path | str) -> ModelCard:
     """Read and validate ``model.json`` of a model folder (files are not checked)."""
-    folder = Path(folder)
-    path = folder / CARD_FILE
+    return _parse_card(Path(folder), _card_bytes(Path(folder)))
+
+
+def _card_bytes(folder: Path) -> bytes:
     try:
-        raw = json.loads(path.read_text())
+        return (folder / CARD_FILE).read_bytes()
     except FileNotFoundError:
         raise ModelFolderError(f"{folder}: no {CARD_FILE}") from None
-    except (OSError, json.JSONDecodeError) as exc:
+    except OSError as exc:
+        raise ModelFolderError(f"{folder}: {CARD_FILE} is not readable JSON ({exc})") from None
+
+
+def _parse_card(folder: Path, data: bytes) -> ModelCard:
+    try:
+        raw = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelFolderError(f"{folder}: {CARD_FILE} is not readable JSON ({exc})") from None
     try:
         return ModelCard.model_validate(raw)
@@ -235,6 +244,39 @@ def load_card(folder: Path | str) -> ModelCard:
         if sha256_file(path) != expected:
             raise ModelFolderError(f"{folder}: {name} does not match the sha256 in {CARD_FILE}")
     return card
+
+
+@dataclass(frozen=True)
+class VerifiedFolder:
+    """A model folder as read once: the card, its fingerprint, and each ONNX file's bytes."""
+
+    card: ModelCard
+    fingerprint: str
+    graphs: dict[str, bytes]
+
+
+def read_verified(folder: Path | str) -> VerifiedFolder:
+    """The card and every ONNX file, each read once and checked against its sha256.
+
+    What a runtime loads is then exactly what was checked: a folder rewritten while it is
+    read (a new version copied over the old) gives either a refusal or one whole version,
+    never the old card with a new graph.
+    """
+    folder = Path(folder)
+    data = _card_bytes(folder)
+    card = _parse_card(folder, data)
+    graphs: dict[str, bytes] = {}
+    for name in card.onnx_files:
+        expected = card.files.get(name)
+        if expected is None:
+            raise ModelFolderError(f"{folder}: {CARD_FILE} lists no sha256 for {name}")
+        try:
+            graphs[name] = (folder / name).read_bytes()
+        except OSError:
+            raise ModelFolderError(f"{folder}: {name} is missing") from None
+        if hashlib.sha256(graphs[name]).hexdigest() != expected:
+            raise ModelFolderError(f"{folder}: {name} does not match the sha256 in {CARD_FILE}")
+    return VerifiedFolder(card, hashlib.sha256(data).hexdigest(), graphs)
 
 
 def write_model_folder(dest: Path | str, card: ModelCard, onnx_bytes: dict[str, bytes]) -> ModelCard:

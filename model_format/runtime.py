@@ -28,8 +28,7 @@ from model_format import (
     ModelCard,
     Step,
     actor_evaluations,
-    card_fingerprint,
-    load_card,
+    read_verified,
     transport_plan,
 )
 
@@ -107,11 +106,12 @@ class Sessions:
     prefix_actor: ort.InferenceSession | None = None  # v_ode of a separate prefix network
 
     @classmethod
-    def load(cls, folder: Path, threads: int, separate_prefix: bool = False) -> Sessions:
-        """The graphs of a folder, each with ``threads`` intra-op threads."""
+    def load(cls, graphs: dict[str, bytes], threads: int, separate_prefix: bool = False) -> Sessions:
+        """A folder's graphs (their checked bytes: ``read_verified``), each with ``threads``
+        intra-op threads."""
         options, providers = session_options(threads), ["CPUExecutionProvider"]
         files = (ACTOR_FILE, CRITIC_FILE, POLICY_FILE, PREFIX_ACTOR_FILE) if separate_prefix else ONNX_FILES
-        return cls(*(ort.InferenceSession(str(folder / f), options, providers=providers) for f in files))
+        return cls(*(ort.InferenceSession(graphs[f], options, providers=providers) for f in files))
 
 
 class OnnxPolicy:
@@ -123,12 +123,15 @@ class OnnxPolicy:
 
     def __init__(self, folder: Path | str, threads: int = 1, wide_threads: int | None = None):
         self.folder = Path(folder)
-        self.fingerprint = card_fingerprint(self.folder)
-        self.card: ModelCard = load_card(self.folder)  # checks every file's sha256
+        # Each file read once, checked, and loaded from those bytes: a folder rewritten
+        # while it loads cannot give the card of one version and a graph of another.
+        verified = read_verified(self.folder)
+        self.fingerprint: str = verified.fingerprint
+        self.card: ModelCard = verified.card
         separate = self.card.sampler.prefix_network == "separate"
-        self.narrow = Sessions.load(self.folder, threads, separate)
+        self.narrow = Sessions.load(verified.graphs, threads, separate)
         wide = wide_threads and wide_threads > threads
-        self.wide = Sessions.load(self.folder, wide_threads, separate) if wide else self.narrow
+        self.wide = Sessions.load(verified.graphs, wide_threads, separate) if wide else self.narrow
         self.actor, self.critic, self.policy = self.narrow.actor, self.narrow.critic, self.narrow.policy
         low = np.asarray(self.card.action.low, np.float32)
         high = np.asarray(self.card.action.high, np.float32)

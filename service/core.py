@@ -70,11 +70,15 @@ class ActingCore:
     def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
         """The named (or default) model; refused naming the loaded ones otherwise."""
         registry = self.registry
+        # One read of the dict: a reload swaps it for a new one in another thread, and the
+        # model found must be the one returned (a second read could miss a removed model).
+        models = registry.models
         name = name or registry.default
-        if name is None or name not in registry.models:
-            loaded = ", ".join(sorted(registry.models)) or "none"
+        policy = models.get(name) if name is not None else None
+        if policy is None:
+            loaded = ", ".join(sorted(models)) or "none"
             raise UnknownModel(f"unknown model {name!r}; loaded: {loaded}")
-        return name, registry.models[name]
+        return name, policy
 
     def sampler_settings(self, policy: OnnxPolicy, steps: int | None, candidates: int | None) -> tuple[int, int]:
         """Steps and candidates of a request: the card's defaults filled in, limits checked."""
