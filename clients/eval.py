@@ -70,6 +70,8 @@ def evaluate(args: argparse.Namespace) -> dict:
             env=env,
             encoding=args.encoding,
             transport=args.transport,
+            retries=args.retries,
+            backoff_s=args.retry_backoff,
         ) as policy:
             with tqdm(total=args.episodes, desc=f"{policy.model} @ {args.url}", unit="ep", file=sys.stderr) as bar:
 
@@ -81,6 +83,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                 results = runner(env, policy, args.episodes, args.seed, on_episode=progress)
             latencies_ms = np.array(policy.latencies_s) * 1e3
             card, nfe, served = policy.card, policy.nfe, policy.served
+            retries = dict(policy.retries_made)
     finally:
         env.close()
     returns = np.array([r.ret for r in results])
@@ -104,6 +107,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         "act_requests": int(latencies_ms.size),
         "latency_ms_p50": float(np.percentile(latencies_ms, 50)),
         "latency_ms_p99": float(np.percentile(latencies_ms, 99)),
+        "retries": retries,
     }
     if args.env == "MultiGoal-v0":
         summary["goals_reached"] = goal_visits(results)
@@ -123,6 +127,8 @@ def print_summary(s: dict) -> None:
         f"  {s['transport']:<9} p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms "
         f"over {s['act_requests']} calls"
     )
+    if s.get("retries"):
+        print("  retries   " + ", ".join(f"{kind}: {n}" for kind, n in sorted(s["retries"].items())))
     if "goals_reached" in s:
         print("  goals     " + ", ".join(f"{g}: {n}" for g, n in s["goals_reached"].items()))
     if s.get("videos"):
@@ -153,6 +159,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--encoding", choices=("json", "raw"), default="json", help="raw: float32 bodies on /act/raw instead of JSON"
     )
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=3,
+        help="send a call that got no answer (refused, reset, timed out, HTTP 502/503, gRPC UNAVAILABLE) again "
+        "up to this many times (0: never); a 4xx or another gRPC status is never retried",
+    )
+    p.add_argument(
+        "--retry-backoff",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="wait before the first retry, doubling for each next one (up to 1 s)",
+    )
     p.add_argument("--record-video", type=Path, default=None, metavar="DIR", help="write an mp4 per episode")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
@@ -173,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("--encoding is for HTTP; gRPC always sends raw float32 tensors")
         if args.episodes < 1 or args.num_envs < 1:
             raise UsageError("--episodes and --num-envs must be at least 1")
+        if args.retries < 0 or args.retry_backoff < 0:
+            raise UsageError("--retries and --retry-backoff must be 0 or more")
         if args.seed < 0:
             raise UsageError("--seed must be 0 or more (it seeds the envs and the candidates' noise)")
         if args.record_video is not None:

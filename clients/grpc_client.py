@@ -12,6 +12,7 @@ from __future__ import annotations
 import grpc
 import numpy as np
 
+from clients.retry import Retry
 from protocol import method_path, oip
 
 
@@ -19,18 +20,37 @@ class OipGrpcError(Exception):
     """The service could not be reached or refused the call (its status and details)."""
 
 
+def retryable_grpc(exc: Exception) -> str | None:
+    """``"UNAVAILABLE"`` for a call worth sending again, else None (any other status is final)."""
+    if isinstance(exc, grpc.RpcError) and exc.code() == grpc.StatusCode.UNAVAILABLE:
+        return "UNAVAILABLE"
+    return None
+
+
 class OipGrpcClient:
     """Calls of ``inference.GRPCInferenceService`` over one channel, reused for every call.
 
     ``target`` is ``host:port`` (a ``grpc://`` prefix is dropped); ``api_key`` goes in the
-    ``x-api-key`` metadata of every call.
+    ``x-api-key`` metadata of every call. A call answered UNAVAILABLE (the server cannot be
+    reached, or is going away) is sent again as ``retry`` says (default ``Retry()``; every
+    call here is pure); any other status is final.
     """
 
-    def __init__(self, target: str, api_key: str | None = None, timeout_s: float = 10.0):
+    def __init__(self, target: str, api_key: str | None = None, timeout_s: float = 10.0, retry: Retry | None = None):
         self.target = target.removeprefix("grpc://").rstrip("/")
         self.timeout_s = timeout_s
+        self.retry = retry if retry is not None else Retry()
         self._metadata = (("x-api-key", api_key),) if api_key else None
-        self._channel = grpc.insecure_channel(self.target)
+        # gRPC waits 1 s, then up to 120 s, before it reconnects a channel whose server went
+        # away, failing calls fast meanwhile: retries would find it still waiting. Reconnect
+        # on the retries' own schedule instead.
+        backoff_ms = max(1, int(self.retry.backoff_s * 1000))
+        options = [
+            ("grpc.initial_reconnect_backoff_ms", backoff_ms),
+            ("grpc.min_reconnect_backoff_ms", backoff_ms),
+            ("grpc.max_reconnect_backoff_ms", max(backoff_ms, int(self.retry.max_backoff_s * 1000))),
+        ]
+        self._channel = grpc.insecure_channel(self.target, options=options)
         self._calls = {
             name: self._channel.unary_unary(
                 method_path(name),
@@ -88,8 +108,11 @@ class OipGrpcClient:
         self.close()
 
     def _call(self, name: str, request):
-        try:
+        def send():
             return self._calls[name](request, timeout=self.timeout_s, metadata=self._metadata)
+
+        try:
+            return self.retry.call(send, retryable_grpc)
         except grpc.RpcError as exc:
             code, details = exc.code(), exc.details()
             if code == grpc.StatusCode.UNAVAILABLE:

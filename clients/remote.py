@@ -16,9 +16,32 @@ from typing import Any
 import httpx
 import numpy as np
 
+from clients.retry import Retry
+
+# Answers that mean no replica computed anything (nginx with no live replica, a replica
+# over its connection limit): sent again, as a refused connection is. Others never are.
+RETRY_STATUSES = frozenset({502, 503})
+# Transport failures after which the call may not have reached a replica's code, or its
+# answer was lost (refused, reset, closed before the answer, timed out).
+RETRY_ERRORS = (httpx.TimeoutException, httpx.NetworkError, httpx.RemoteProtocolError)
+
 
 class RemotePolicyError(Exception):
     """The service could not be reached, refused the request, or does not fit the env."""
+
+
+class _Unavailable(Exception):
+    """A 502 or 503: raised inside a try so that it is retried like a refused connection."""
+
+    def __init__(self, response: httpx.Response):
+        self.response = response
+
+
+def retryable_http(exc: Exception) -> str | None:
+    """The kind of an HTTP failure worth sending again (see ``clients.retry``), else None."""
+    if isinstance(exc, _Unavailable):
+        return f"http {exc.response.status_code}"
+    return type(exc).__name__ if isinstance(exc, RETRY_ERRORS) else None
 
 
 class RemotePolicy:
@@ -31,6 +54,12 @@ class RemotePolicy:
     sends and receives little-endian float32 (``POST /act/raw``) instead of JSON.
     ``transport="grpc"``: ``url`` is the gRPC ``host:port`` (``TRFP_GRPC_PORT``) and each
     call is an Open Inference Protocol ``ModelInfer`` with raw float32 tensors.
+
+    A call that gets no answer (connection refused or reset, a timeout, HTTP 502/503, gRPC
+    UNAVAILABLE: a replica died, restarted or is draining) is sent again up to ``retries``
+    times, after ``backoff_s`` doubling up to ``max_backoff_s`` (``clients.retry``); every
+    call is pure, so that is safe. Other answers (a 4xx, another gRPC status) never are.
+    ``retries_made`` counts the retries by the failure that caused them.
     """
 
     def __init__(
@@ -45,6 +74,9 @@ class RemotePolicy:
         timeout_s: float = 10.0,
         encoding: str = "json",
         transport: str = "http",
+        retries: int = 3,
+        backoff_s: float = 0.1,
+        max_backoff_s: float = 1.0,
     ):
         if encoding not in ("json", "raw"):
             raise RemotePolicyError(f"encoding must be 'json' or 'raw', got {encoding!r}")
@@ -57,6 +89,11 @@ class RemotePolicy:
         self.nfe: int | None = None  # as the service reported for the last call
         self.served: dict = {}  # steps, candidates and deterministic the service last used
         self._grpc = self._http = None
+        try:
+            self.retry = Retry(retries, backoff_s, max_backoff_s)
+        except ValueError as exc:
+            raise RemotePolicyError(str(exc)) from None
+        self.retries_made = self.retry.made
         if transport == "grpc":
             self._connect_grpc(model, api_key, timeout_s)
         else:
@@ -72,7 +109,7 @@ class RemotePolicy:
 
         if "://" in self.url and not self.url.startswith("grpc://"):
             raise RemotePolicyError(f"a gRPC target is host:port (TRFP_GRPC_PORT), got the URL {self.url}")
-        self._grpc = OipGrpcClient(self.url, api_key=api_key, timeout_s=timeout_s)
+        self._grpc = OipGrpcClient(self.url, api_key=api_key, timeout_s=timeout_s, retry=self.retry)
         try:
             self.card = self._grpc.metadata(model)
         except OipGrpcError as exc:
@@ -186,8 +223,16 @@ class RemotePolicy:
         return self._reply(self._send(method, path, **kwargs), path)
 
     def _send(self, method: str, path: str, **kwargs) -> httpx.Response:
+        def send() -> httpx.Response:
+            response = self._http.request(method, path, **kwargs)
+            if response.status_code in RETRY_STATUSES:
+                raise _Unavailable(response)
+            return response
+
         try:
-            return self._http.request(method, path, **kwargs)
+            return self.retry.call(send, retryable_http)
+        except _Unavailable as exc:  # out of retries: the caller reports the answer
+            return exc.response
         except httpx.ConnectError:
             raise RemotePolicyError(f"cannot reach the policy service at {self.url} (is it running?)") from None
         except httpx.TimeoutException:
