@@ -20,6 +20,20 @@ class OipGrpcError(Exception):
     """The service could not be reached or refused the call (its status and details)."""
 
 
+def reconnect_options(retry: Retry) -> list[tuple[str, int]]:
+    """Channel options that reconnect on the retries' schedule.
+
+    gRPC waits 1 s, then up to 120 s, before it reconnects a channel whose server went away,
+    failing calls fast meanwhile: retries would find it still waiting.
+    """
+    backoff_ms = max(1, int(retry.backoff_s * 1000))
+    return [
+        ("grpc.initial_reconnect_backoff_ms", backoff_ms),
+        ("grpc.min_reconnect_backoff_ms", backoff_ms),
+        ("grpc.max_reconnect_backoff_ms", max(backoff_ms, int(retry.max_backoff_s * 1000))),
+    ]
+
+
 def retryable_grpc(exc: Exception) -> str | None:
     """``"UNAVAILABLE"`` for a call worth sending again, else None (any other status is final)."""
     if isinstance(exc, grpc.RpcError) and exc.code() == grpc.StatusCode.UNAVAILABLE:
@@ -41,16 +55,7 @@ class OipGrpcClient:
         self.timeout_s = timeout_s
         self.retry = retry if retry is not None else Retry()
         self._metadata = (("x-api-key", api_key),) if api_key else None
-        # gRPC waits 1 s, then up to 120 s, before it reconnects a channel whose server went
-        # away, failing calls fast meanwhile: retries would find it still waiting. Reconnect
-        # on the retries' own schedule instead.
-        backoff_ms = max(1, int(self.retry.backoff_s * 1000))
-        options = [
-            ("grpc.initial_reconnect_backoff_ms", backoff_ms),
-            ("grpc.min_reconnect_backoff_ms", backoff_ms),
-            ("grpc.max_reconnect_backoff_ms", max(backoff_ms, int(self.retry.max_backoff_s * 1000))),
-        ]
-        self._channel = grpc.insecure_channel(self.target, options=options)
+        self._channel = grpc.insecure_channel(self.target, options=reconnect_options(self.retry))
         self._calls = {
             name: self._channel.unary_unary(
                 method_path(name),
