@@ -27,7 +27,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     TRFP_MODEL_DIR=/models
 USER trfp
 EXPOSE 8000 8001
-HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+HEALTHCHECK --interval=5s --timeout=2s --start-period=20s --retries=2 \
   CMD ["python3", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
 # Idle keep-alive connections close after 5 s; at most 512 connections at once (503 past it).
 CMD ["uvicorn", "service.app:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log", "--timeout-keep-alive", "5", "--limit-concurrency", "512"]
