@@ -47,12 +47,14 @@ class Retry:
     def call(self, send: Callable[[], T], retryable: Callable[[Exception], str | None]) -> T:
         """``send()``, sent again while it fails with an exception that ``retryable`` names
         (the kind, counted in ``made``; None: raise it now) and retries are left."""
-        delays = self.delays()
+        delays = None  # made at the first failure: a call that succeeds pays nothing for retries
         while True:
             try:
                 return send()
             except Exception as exc:
                 kind = retryable(exc)
+                if kind is not None and delays is None:
+                    delays = self.delays()
                 delay = next(delays, None) if kind is not None else None
                 if delay is None:
                     raise

@@ -24,16 +24,21 @@ import asyncio
 import logging
 import signal
 import threading
+from collections.abc import Callable
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import grpc
 
 from service.core import ActingCore
 
+if TYPE_CHECKING:
+    from uvicorn import Server
+
 log = logging.getLogger("trfp.service")
 
 
-def uvicorn_server(handler: object):
+def uvicorn_server(handler: object) -> Server | None:
     """The ``uvicorn.Server`` whose ``handle_exit`` is ``handler``, else None."""
     try:
         from uvicorn import Server
@@ -48,7 +53,8 @@ class Drain:
 
     def __init__(self, core: ActingCore, delay_s: float, timeout_s: float, grpc_server: grpc.aio.Server | None = None):
         self.core, self.delay_s, self.timeout_s, self.grpc_server = core, delay_s, timeout_s, grpc_server
-        self._uvicorn_exit = None  # uvicorn's SIGTERM handler, called once the delay is over
+        # uvicorn's SIGTERM handler, called once the delay is over.
+        self._uvicorn_exit: Callable[[int, FrameType | None], None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._skip_delay = asyncio.Event()
         self._task: asyncio.Task | None = None
