@@ -116,6 +116,20 @@ async def with_retries(run: Run, transport: str, attempt) -> None:
     run.records.append(Record(transport, sent, time.perf_counter() - started, outcome, instance, tuple(retries)))
 
 
+async def http_attempt(run: Run, key: tuple, sent, answer) -> tuple[str, str, str | None]:
+    """One try of an HTTP request (the coroutine ``sent``): (outcome, replica, the kind of
+    failure if the clients retry it); ``answer(reply)`` is what a 200 is checked by."""
+    try:
+        reply = await sent
+    except httpx.HTTPError as exc:
+        return type(exc).__name__, "?", retryable_http(exc)
+    instance = reply.headers.get("x-trfp-instance", "?")
+    if reply.status_code != 200:
+        kind = f"http {reply.status_code}" if reply.status_code in RETRY_STATUSES else None
+        return f"http {reply.status_code}", instance, kind
+    return run.check(key, answer(reply)), instance, None
+
+
 async def http_client(run: Run, i: int) -> None:
     """One HTTP client: ``/act`` with one observation, one keep-alive connection."""
     args = run.args
@@ -127,18 +141,12 @@ async def http_client(run: Run, i: int) -> None:
             seed = i * SEEDS + k % SEEDS
             body = json.dumps({"model": args.model, "observation": args.obs, "steps": 1, "seed": seed})
 
-            async def attempt() -> tuple[str, str, str | None]:
-                try:
-                    reply = await client.post("/act", content=body)
-                except httpx.HTTPError as exc:
-                    return type(exc).__name__, "?", retryable_http(exc)
-                instance = reply.headers.get("x-trfp-instance", "?")
-                if reply.status_code != 200:
-                    kind = f"http {reply.status_code}" if reply.status_code in RETRY_STATUSES else None
-                    return f"http {reply.status_code}", instance, kind
-                return run.check(("http", seed), json.dumps(reply.json()["action"]).encode()), instance, None
+            def answer(reply: httpx.Response) -> bytes:
+                return json.dumps(reply.json()["action"]).encode()
 
-            await with_retries(run, "http", attempt)
+            await with_retries(
+                run, "http", lambda: http_attempt(run, ("http", seed), client.post("/act", content=body), answer)
+            )
 
         await paced(run, send)
 
@@ -154,16 +162,9 @@ async def heavy_client(run: Run, i: int) -> None:
             seed = 10_000 + i * SEEDS + k % SEEDS
             params = {"model": args.model, "seed": seed, **HEAVY_PARAMS}
 
-            async def attempt(seed=seed, params=params) -> tuple[str, str, str | None]:
-                try:
-                    reply = await client.post("/act/raw", content=body, params=params)
-                except httpx.HTTPError as exc:
-                    return type(exc).__name__, "?", retryable_http(exc)
-                instance = reply.headers.get("x-trfp-instance", "?")
-                if reply.status_code != 200:
-                    kind = f"http {reply.status_code}" if reply.status_code in RETRY_STATUSES else None
-                    return f"http {reply.status_code}", instance, kind
-                return run.check(("heavy", seed), reply.content), instance, None
+            def attempt(seed=seed, params=params):
+                sent = client.post("/act/raw", content=body, params=params)
+                return http_attempt(run, ("heavy", seed), sent, lambda reply: reply.content)
 
             await with_retries(run, "http heavy", attempt)
             k += 1

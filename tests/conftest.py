@@ -103,6 +103,32 @@ def post(client, **body):
     return client.post("/act", json=body)
 
 
+@pytest.fixture(scope="module")
+def grpc_server(tmp_path_factory):
+    """(HTTP URL, gRPC target) of a server of the shipped MultiGoal-v0 with gRPC on."""
+    models = tmp_path_factory.mktemp("served_grpc")
+    shutil.copytree(SERVED_MODEL, models / SERVED_MODEL.name)
+    port = free_port()
+    with serve(models, TRFP_GRPC_PORT=str(port)) as url:
+        yield url, f"127.0.0.1:{port}"
+
+
+def grpc_call(target: str, method: str, request, metadata=None, timeout: float = 30):
+    """One RPC with the protocol's messages, on a channel of its own (no client library in between)."""
+    import grpc
+
+    from protocol import method_path, oip
+
+    request_type, response_type = oip.METHODS[method]
+    with grpc.insecure_channel(target) as channel:
+        stub = channel.unary_unary(
+            method_path(method),
+            request_serializer=request_type.SerializeToString,
+            response_deserializer=response_type.FromString,
+        )
+        return stub(request, metadata=metadata, timeout=timeout)
+
+
 @pytest.fixture
 def live_server(model_dir):
     """A real uvicorn process over ``model_dir``; yields its URL."""

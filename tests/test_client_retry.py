@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import subprocess
 import sys
 import threading
@@ -18,7 +17,7 @@ import numpy as np
 import pytest
 
 from clients.remote import RemotePolicy, RemotePolicyError
-from tests.conftest import REPO, SERVED_MODEL, free_port, serve
+from tests.conftest import REPO
 from tests.flaky_proxy import FlakyProxy
 
 OBS = np.array([0.1, 0.2], np.float32)
@@ -26,13 +25,10 @@ FAST = {"backoff_s": 0.02, "max_backoff_s": 0.2}
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(grpc_server):
     """(HTTP port, gRPC port) of a real server of the shipped MultiGoal-v0."""
-    models = tmp_path_factory.mktemp("served")
-    shutil.copytree(SERVED_MODEL, models / SERVED_MODEL.name)
-    grpc_port = free_port()
-    with serve(models, TRFP_GRPC_PORT=str(grpc_port)) as url:
-        yield int(url.rsplit(":", 1)[1]), grpc_port
+    url, target = grpc_server
+    return int(url.rsplit(":", 1)[1]), int(target.rsplit(":", 1)[1])
 
 
 @pytest.fixture

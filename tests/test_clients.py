@@ -37,16 +37,6 @@ def server(tmp_path_factory):
         yield url
 
 
-@pytest.fixture(scope="module")
-def grpc_server(tmp_path_factory):
-    """(HTTP URL, gRPC target) of a server of the shipped MultiGoal-v0 with gRPC on."""
-    models = tmp_path_factory.mktemp("served_grpc")
-    shutil.copytree(SERVED_MODEL, models / SERVED_MODEL.name)
-    port = free_port()
-    with serve(models, TRFP_GRPC_PORT=str(port)) as url:
-        yield url, f"127.0.0.1:{port}"
-
-
 def eval_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*EVAL, *args], cwd=REPO, capture_output=True, text=True, timeout=300)
 

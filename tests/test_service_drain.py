@@ -12,26 +12,14 @@ import grpc
 import httpx
 import numpy as np
 
-from protocol import method_path, oip
-from tests.conftest import free_port, server_process
+from protocol import oip
+from tests.conftest import free_port, grpc_call, server_process
 
 # The heaviest request the default limits allow (TRFP_MAX_WORK actor evaluations): about
 # 2 s on a busy 2-core machine, and heavy calls run one at a time (TRFP_HEAVY_CONCURRENCY),
 # so a few of them keep the replica busy well past the drain delay.
 HEAVY = {"observations": [[0.1, 0.2]] * 1024, "steps": 32, "candidates": 4, "deterministic": False}
 CHEAP = {"observation": [0.1, 0.2], "steps": 1}
-
-
-def grpc_call(target: str, method: str, request, timeout: float = 300):
-    """One RPC with the protocol's messages, on a channel of its own."""
-    request_type, response_type = oip.METHODS[method]
-    with grpc.insecure_channel(target) as channel:
-        stub = channel.unary_unary(
-            method_path(method),
-            request_serializer=request_type.SerializeToString,
-            response_deserializer=response_type.FromString,
-        )
-        return stub(request, timeout=timeout)
 
 
 def heavy_infer_request():
@@ -58,7 +46,8 @@ def in_flight(url: str, grpc_target: str | None, http_requests: int) -> tuple[li
 
     def rpc() -> None:
         try:
-            status = 200 if grpc_call(grpc_target, "ModelInfer", heavy_infer_request()).outputs else "empty"
+            reply = grpc_call(grpc_target, "ModelInfer", heavy_infer_request(), timeout=300)
+            status = 200 if reply.outputs else "empty"
         except grpc.RpcError as exc:
             status = exc.code().name
         done["grpc"] = (status, time.monotonic())

@@ -13,6 +13,7 @@ import pytest
 
 from protocol import method_path, oip
 from tests.conftest import PYTHON, REPO, SERVED_MODEL, free_port, serve
+from tests.conftest import grpc_call as call
 
 MODEL = "MultiGoal-v0"
 OBS = np.array([[0.1, 0.2], [0.3, -0.4], [1.0, 2.0]], np.float32)
@@ -26,18 +27,6 @@ def servers(tmp_path_factory):
     port = free_port()
     with serve(models, TRFP_GRPC_PORT=str(port)) as url:
         yield url, f"127.0.0.1:{port}", models
-
-
-def call(target: str, method: str, request, metadata=None, timeout: float = 30):
-    """One RPC with the protocol's messages (no client library in between)."""
-    request_type, response_type = oip.METHODS[method]
-    with grpc.insecure_channel(target) as channel:
-        stub = channel.unary_unary(
-            method_path(method),
-            request_serializer=request_type.SerializeToString,
-            response_deserializer=response_type.FromString,
-        )
-        return stub(request, metadata=metadata, timeout=timeout)
 
 
 def infer_request(obs=OBS, raw: bool = True, datatype: str = "FP32", **params) -> object:
