@@ -41,6 +41,7 @@ nav:
       - Model folders: model-format.md
       - The policy service: serving.md
       - Deployment: deployment.md
+      - Faults, retries and drain: faults.md
       - Security: security.md
       - Observability: observability.md
       - Clients: clients.md

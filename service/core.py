@@ -41,11 +41,21 @@ class ActingCore:
 
     def __init__(self, settings: Settings, registry: ModelRegistry, batcher: Batcher | None):
         self.settings, self.registry, self.batcher = settings, registry, batcher
+        # Set by the SIGTERM handler (service.drain): readiness fails while the work in flight finishes.
+        self.draining = False
         # Heavy calls (worker threads) run at most this many at once: cheap requests and
         # health checks keep a core while the heaviest allowed request runs.
         self.heavy = asyncio.Semaphore(settings.heavy_concurrency)
         if batcher is not None:
             batcher.heavy = self.heavy
+
+    def not_ready(self) -> str | None:
+        """Why this replica should get no new work (draining, or no model loaded); None when ready."""
+        if self.draining:
+            return "shutting down: finishing the requests in flight"
+        if not self.registry.models:
+            return "no model is loaded"
+        return None
 
     def authenticate(self, api_key: str | None, authorization: str | None = None) -> None:
         """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time.
@@ -60,11 +70,15 @@ class ActingCore:
     def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
         """The named (or default) model; refused naming the loaded ones otherwise."""
         registry = self.registry
+        # One read of the dict: a reload swaps it for a new one in another thread, and the
+        # model found must be the one returned (a second read could miss a removed model).
+        models = registry.models
         name = name or registry.default
-        if name is None or name not in registry.models:
-            loaded = ", ".join(sorted(registry.models)) or "none"
+        policy = models.get(name) if name is not None else None
+        if policy is None:
+            loaded = ", ".join(sorted(models)) or "none"
             raise UnknownModel(f"unknown model {name!r}; loaded: {loaded}")
-        return name, registry.models[name]
+        return name, policy
 
     def sampler_settings(self, policy: OnnxPolicy, steps: int | None, candidates: int | None) -> tuple[int, int]:
         """Steps and candidates of a request: the card's defaults filled in, limits checked."""

@@ -103,6 +103,32 @@ def post(client, **body):
     return client.post("/act", json=body)
 
 
+@pytest.fixture(scope="module")
+def grpc_server(tmp_path_factory):
+    """(HTTP URL, gRPC target) of a server of the shipped MultiGoal-v0 with gRPC on."""
+    models = tmp_path_factory.mktemp("served_grpc")
+    shutil.copytree(SERVED_MODEL, models / SERVED_MODEL.name)
+    port = free_port()
+    with serve(models, TRFP_GRPC_PORT=str(port)) as url:
+        yield url, f"127.0.0.1:{port}"
+
+
+def grpc_call(target: str, method: str, request, metadata=None, timeout: float = 30):
+    """One RPC with the protocol's messages, on a channel of its own (no client library in between)."""
+    import grpc
+
+    from protocol import method_path, oip
+
+    request_type, response_type = oip.METHODS[method]
+    with grpc.insecure_channel(target) as channel:
+        stub = channel.unary_unary(
+            method_path(method),
+            request_serializer=request_type.SerializeToString,
+            response_deserializer=response_type.FromString,
+        )
+        return stub(request, metadata=metadata, timeout=timeout)
+
+
 @pytest.fixture
 def live_server(model_dir):
     """A real uvicorn process over ``model_dir``; yields its URL."""
@@ -123,14 +149,26 @@ def serve(model_dir: Path, http: str = "auto", **env: str) -> Iterator[str]:
 
     ``http`` picks uvicorn's HTTP parser (``h11``, ``httptools``, or ``auto``).
     """
+    with server_process(model_dir, http, **env) as (url, _proc):
+        yield url
+
+
+@contextlib.contextmanager
+def server_process(
+    model_dir: Path, http: str = "auto", log: Path | None = None, **env: str
+) -> Iterator[tuple[str, subprocess.Popen]]:
+    """``serve``, yielding the URL and the process (for tests that signal it); ``log``
+    receives its output. Test servers stop at once on SIGTERM (``TRFP_DRAIN_DELAY_S`` 0)
+    unless ``env`` says otherwise."""
     port = free_port()
-    environ = os.environ | {"TRFP_MODEL_DIR": str(model_dir)} | env
+    environ = os.environ | {"TRFP_MODEL_DIR": str(model_dir), "TRFP_DRAIN_DELAY_S": "0"} | env
+    output = open(log, "wb") if log is not None else subprocess.DEVNULL  # closed below
     proc = subprocess.Popen(
         [PYTHON, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port", str(port), "--http", http],
         cwd=REPO,
         env=environ,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stdout=output,
+        stderr=subprocess.STDOUT if log is not None else subprocess.DEVNULL,
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -144,7 +182,10 @@ def serve(model_dir: Path, http: str = "auto", **env: str) -> Iterator[str]:
             if time.time() > deadline or proc.poll() is not None:
                 raise AssertionError("the server did not become ready")
             time.sleep(0.2)
-        yield url
+        yield url, proc
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+        if proc.poll() is None:
+            proc.terminate()
+        proc.wait(timeout=30)
+        if log is not None:
+            output.close()
