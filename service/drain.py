@@ -97,7 +97,7 @@ class Drain:
         )
         try:
             await asyncio.wait_for(self._skip_delay.wait(), self.delay_s)
-        except asyncio.TimeoutError:  # the delay is over (3.10's wait_for raises this one)
+        except TimeoutError:  # the delay is over (3.10's wait_for raises this one)
             pass
         self.stop_grpc()
         # uvicorn's own handler: close the listening socket, close idle connections, wait

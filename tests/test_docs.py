@@ -13,6 +13,7 @@ import json
 import re
 import shlex
 import subprocess
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -85,15 +86,7 @@ CONSOLES = sorted({c for _, line in COMMANDS for c in CONSOLE.findall(line)})
 TARGETS = sorted({t for _, line in COMMANDS for t in MAKE.findall(line)})
 
 
-def console_scripts(pyproject: str) -> dict[str, str]:
-    """``[project.scripts]`` of pyproject.toml: name -> ``module:function`` (read without
-    tomllib, which Python 3.10 lacks)."""
-    section = re.search(r"^\[project\.scripts\]\n(.*?)(?=^\[|\Z)", pyproject, re.S | re.M)
-    assert section, "pyproject.toml has no [project.scripts]"
-    return dict(re.findall(r'^([\w-]+)\s*=\s*"([\w.]+:\w+)"', section.group(1), re.M))
-
-
-ENTRY_POINTS = console_scripts((REPO / "pyproject.toml").read_text())
+ENTRY_POINTS: dict[str, str] = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
 
 
 # Runs each ``--help`` as the command would (``-m``: the module as ``__main__``; a script by

@@ -36,10 +36,9 @@ import os
 import signal
 import subprocess
 import sys
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import tomllib
 
 from envs import UsageError
 from training.run.config import TrainConfig, check_flags
