@@ -223,7 +223,7 @@ def test_vector_env_one_request_per_step(server):
 
 def test_curl_example(server):
     proc = subprocess.run(
-        ["bash", str(REPO / "clients/examples/act.sh"), server, "MultiGoal-v0", "[0.5, -0.5]"],
+        [str(REPO / "clients/examples/act.sh"), server, "MultiGoal-v0", "[0.5, -0.5]"],  # run as users do: executable
         capture_output=True,
         text=True,
         timeout=60,
@@ -271,7 +271,3 @@ def test_clients_import_no_torch_and_no_onnxruntime():
     )
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.stdout.strip() == "ok", proc.stderr
-
-
-def test_examples_exist():
-    assert Path(REPO / "clients/examples/act.sh").stat().st_mode & 0o111

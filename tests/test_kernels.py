@@ -151,8 +151,9 @@ def test_a_lock_left_by_a_killed_build_does_not_hang_the_next_load(tmp_path, mon
 def test_each_version_of_the_source_builds_in_its_own_folder():
     from training.algo.kernels import build_directory
 
-    assert build_directory("a") != build_directory("b")
-    assert build_directory("a") == build_directory("a")
+    a, b = build_directory("a"), build_directory("b")
+    assert a == build_directory("a") and a.parent == b.parent  # stable, side by side
+    assert a.name.startswith("trfp_kernels_") and b.name.startswith("trfp_kernels_") and a.name != b.name
 
 
 def test_each_environment_builds_in_its_own_folder(monkeypatch):
@@ -162,4 +163,5 @@ def test_each_environment_builds_in_its_own_folder(monkeypatch):
 
     here = build_directory("a")
     monkeypatch.setattr(sys, "prefix", "/some/other/venv")
-    assert build_directory("a") != here
+    other = build_directory("a")
+    assert other.parent == here.parent and other.name != here.name

@@ -45,8 +45,10 @@ def _raw_http(port: int, head: bytes, body_chunks: list[bytes]) -> bytes:
         return sock.recv(65536)
 
 
-@pytest.mark.parametrize("parser", ["h11", "httptools"])
-def test_a_chunked_body_with_a_small_content_length_is_counted(model_dir, parser):
+# h11 counts the chunked body past the limit (413); httptools refuses a request carrying
+# both Content-Length and Transfer-Encoding outright (400). Either way it is never parsed.
+@pytest.mark.parametrize("parser, expected", [("h11", 413), ("httptools", 400)])
+def test_a_chunked_body_with_a_small_content_length_is_counted(model_dir, parser, expected):
     body = json.dumps({"observations": [[0.0, 0.0]] * 2000}).encode()  # ~26 KB against a 4 KB limit
     chunked = [b"%x\r\n%s\r\n" % (len(body[i : i + 4096]), body[i : i + 4096]) for i in range(0, len(body), 4096)]
     with serve(model_dir, parser, TRFP_MAX_BODY_BYTES="4096", TRFP_MAX_BATCH="4096") as url:
@@ -57,7 +59,7 @@ def test_a_chunked_body_with_a_small_content_length_is_counted(model_dir, parser
         )
         reply = _raw_http(port, head, [*chunked, b"0\r\n\r\n"])
     status = int(reply.split(b" ", 2)[1])
-    assert status in (400, 413), reply[:300]  # never parsed as a request (was 200)
+    assert status == expected, reply[:300]  # never parsed as a request (was 200)
 
 
 # -- Work before the key: the key is checked before a byte of the body is read.
