@@ -1,10 +1,12 @@
-"""A model reload never answers from a half-loaded model: requests see the old version or
-the new one, whole, and a folder rewritten while it loads cannot mix two versions."""
+"""Loading and reloading model folders: corrupt or tampered folders are refused while the
+others load, and a reload never answers from a half-loaded model (requests see the old
+version or the new one, whole; a folder rewritten while it loads cannot mix two versions)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 import threading
 from pathlib import Path
@@ -14,6 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from model_format import CARD_FILE, ONNX_FILES
+from tests.conftest import post
 
 MODEL = "MultiGoal-v0"
 OBS = [[0.1, 0.2], [-0.3, 0.4]]
@@ -131,3 +134,90 @@ def test_requests_during_reloads_get_the_old_or_the_new_version(versions, monkey
             np.testing.assert_allclose(got, ref_b, atol=1e-6)  # B, whole, or a mix: fail
             seen["b"] += 1
     assert seen["b"] > 0, seen  # the reloads did take effect
+
+
+def test_corrupt_and_tampered_folders_are_refused_and_others_load(model_dir, monkeypatch, caplog):
+    import shutil
+
+    shutil.copytree(model_dir / MODEL, model_dir / "tampered")
+    (model_dir / "tampered" / "critic.onnx").write_bytes(b"\x00" * 100)
+    (model_dir / "broken").mkdir()
+    (model_dir / "broken" / "model.json").write_text("{")
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    from service.app import create_app
+
+    app = create_app()
+
+    with caplog.at_level(logging.ERROR, logger="trfp.service"), TestClient(app) as c:
+        listing = c.get("/models").json()
+        assert [m["name"] for m in listing["models"]] == [MODEL]
+        assert "sha256" in listing["refused"]["tampered"] and "JSON" in listing["refused"]["broken"]
+        assert post(c, observation=[0.0, 0.0]).status_code == 200
+        assert post(c, observation=[0.0, 0.0], model="tampered").status_code == 404
+    logged = caplog.text
+    assert "refused model folder tampered" in logged and "refused model folder broken" in logged
+
+
+def test_not_ready_without_models(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(tmp_path))
+    from service.app import create_app
+
+    app = create_app()
+
+    with TestClient(app) as c:
+        assert c.get("/healthz").status_code == 200
+        assert c.get("/readyz").status_code == 503
+        r = post(c, observation=[0.0, 0.0])
+        assert r.status_code == 404 and "loaded: none" in r.json()["error"]
+
+
+def test_reload_picks_up_new_and_replaced_models_and_keeps_the_old_when_refused(model_dir, monkeypatch):
+    from model_format import ONNX_FILES, read_card, write_model_folder
+
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    from service.app import create_app
+
+    app = create_app()
+
+    source = model_dir / MODEL
+    card = read_card(source)
+    blobs = {n: (source / n).read_bytes() for n in ONNX_FILES}
+    with TestClient(app) as c:
+        before = post(c, observation=[0.3, 0.3], seed=1).json()
+        write_model_folder(model_dir / "second", card.model_copy(update={"name": "second"}), blobs)
+        listing = c.post("/models/reload").json()
+        assert [m["name"] for m in listing["models"]] == [MODEL, "second"]
+        assert post(c, observation=[0.3, 0.3], seed=1, model="second").json()["action"] == before["action"]
+        # A replaced folder that is corrupt is refused; the old version keeps serving.
+        (source / "policy.onnx").write_bytes(b"garbage")
+        (source / "model.json").write_text((source / "model.json").read_text().replace('"seed": 0', '"seed": 9'))
+        listing = c.post("/models/reload").json()
+        assert MODEL in listing["refused"] and MODEL in [m["name"] for m in listing["models"]]
+        assert post(c, observation=[0.3, 0.3], seed=1).json()["action"] == before["action"]
+        # A removed folder is dropped.
+        import shutil
+
+        shutil.rmtree(model_dir / "second")
+        assert "second" not in [m["name"] for m in c.post("/models/reload").json()["models"]]
+
+
+def test_reload_needs_the_api_key(model_dir, monkeypatch):
+    monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
+    monkeypatch.setenv("TRFP_API_KEY", "k")
+    from service.app import create_app
+
+    app = create_app()
+
+    with TestClient(app) as c:
+        assert c.post("/models/reload").status_code == 401
+        assert c.post("/models/reload", headers={"x-api-key": "k"}).status_code == 200
+        # With a key, only the health routes stay open unless TRFP_PUBLIC_PATHS opens more.
+        for path in ("/metrics", "/docs", "/openapi.json", "/models", "/v2"):
+            assert c.get(path).status_code == 401, path
+            assert c.get(path, headers={"x-api-key": "k"}).status_code == 200, path
+        for path in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"):
+            assert c.get(path).status_code == 200, path
+    monkeypatch.setenv("TRFP_PUBLIC_PATHS", '["/metrics", "/doc*"]')
+    with TestClient(create_app()) as c:
+        assert c.get("/metrics").status_code == 200 and c.get("/docs").status_code == 200
+        assert c.get("/openapi.json").status_code == 401
