@@ -17,7 +17,7 @@ from model_format.runtime import Actions, OnnxPolicy
 from service.auth import key_matches
 from service.batching import INLINE_MAX_WORK, Batcher, call_work, run_policy
 from service.errors import ClientGone, DeadlineExceeded, InvalidInput, OverLimit, Unauthenticated, UnknownModel
-from service.middleware import BATCH, NFE
+from service.metrics import BATCH, NFE
 from service.registry import ModelRegistry
 from service.settings import Settings
 

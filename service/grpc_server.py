@@ -36,7 +36,7 @@ from service.errors import (
     UnknownModel,
     UnsupportedMediaType,
 )
-from service.middleware import REQUESTS, observe_request
+from service.metrics import REQUESTS, observe_request
 from service.tensors import MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
 
 log = logging.getLogger("trfp.service")

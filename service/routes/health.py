@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.middleware import REGISTRY
+from service.metrics import REGISTRY
 from service.schemas import ErrorBody
 
 router = APIRouter(tags=["health"])
