@@ -9,15 +9,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from pydantic import ValidationError
 
-from service.core import RAW_TYPE, ActingCore, observation_batch, raw_observations
+from service.core import RAW_TYPE, observation_batch, raw_observations
 from service.errors import UnsupportedMediaType
+from service.routes import Core
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
 
 router = APIRouter(tags=["act"])
-
-
-def _core(request: Request) -> ActingCore:
-    return request.app.state.core
 
 
 def parse_act_request(raw: bytes) -> ActRequest:
@@ -41,13 +38,12 @@ def parse_act_request(raw: bytes) -> ActRequest:
         }
     },
 )
-async def act(request: Request) -> Response:
+async def act(request: Request, core: Core) -> Response:
     """Sample actions for one observation or a batch."""
     # The hot path: the route reads its own body (no dependencies for FastAPI to solve, no
     # JSON decoded twice) and sends its own reply (FastAPI would re-validate a returned
     # model); pydantic's Rust core reads and writes the JSON.
     body = parse_act_request(await request.body())
-    core = _core(request)
     single = body.observation is not None
     field = "observation" if single else "observations"
     rows = [body.observation] if single else body.observations
@@ -97,6 +93,7 @@ async def act(request: Request) -> Response:
 )
 async def act_raw(
     request: Request,
+    core: Core,
     model: str | None = Query(None, description="model name (default: the service's default model)"),
     steps: int | None = Query(None, ge=1, description="K transport steps (default: the model's K)"),
     candidates: int | None = Query(None, ge=1, description="N candidates (default: the model's)"),
@@ -106,7 +103,6 @@ async def act_raw(
     """``/act`` for high-rate clients: the body is raw little-endian float32 observations
     ([B, obs_dim], row-major; ``X-Trfp-Shape: B,obs_dim`` optional), the options are query
     parameters, and the reply is raw float32 too. Errors answer JSON, as on ``/act``."""
-    core = _core(request)
 
     def decode(policy):
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()

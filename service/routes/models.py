@@ -4,14 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from service.core import ActingCore
+from service.routes import Core
 from service.schemas import ErrorBody, ModelList
 
 router = APIRouter(tags=["models"])
-
-
-def _core(request: Request) -> ActingCore:
-    return request.app.state.core
 
 
 def public_card(policy) -> dict:
@@ -22,25 +18,24 @@ def public_card(policy) -> dict:
 
 
 @router.get("/models", response_model=ModelList)
-def list_models(request: Request) -> ModelList:
+def list_models(request: Request, core: Core) -> ModelList:
     """The loaded model cards, the default model, and refused folders with the reason."""
-    registry = _core(request).registry
+    registry = core.registry
     cards = [public_card(registry.models[name]) | {"name": name} for name in sorted(registry.models)]
     return ModelList(default=registry.default, models=cards, refused=registry.refused)
 
 
 @router.post("/models/reload", response_model=ModelList, responses={401: {"model": ErrorBody}})
-def reload_models(request: Request) -> ModelList:
+def reload_models(request: Request, core: Core) -> ModelList:
     """Rescan the model dir without a restart: new and replaced folders are loaded; a
     folder that fails to load is refused and its previous version, if any, keeps serving."""
-    core = _core(request)
     core.authenticate(request.headers.get("x-api-key"), request.headers.get("authorization"))
     core.registry.load_all()
-    return list_models(request)
+    return list_models(request, core)
 
 
 @router.get("/models/{name}", responses={404: {"model": ErrorBody}})
-def model_card(name: str, request: Request) -> dict:
+def model_card(name: str, request: Request, core: Core) -> dict:
     """One model card (``model.json``)."""
-    name, policy = _core(request).find_model(name)
+    name, policy = core.find_model(name)
     return public_card(policy) | {"name": name}

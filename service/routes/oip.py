@@ -24,8 +24,8 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
 
 from model_format.version import VERSION
-from service.core import ActingCore
 from service.errors import InvalidInput
+from service.routes import Core
 from service.schemas import ErrorBody, inline_refs
 from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
 
@@ -96,10 +96,6 @@ class InferResponse(BaseModel):
     outputs: list[InferOutput]
 
 
-def _core(request: Request) -> ActingCore:
-    return request.app.state.core
-
-
 router = APIRouter(prefix="/v2", tags=["open inference protocol v2"])
 
 
@@ -116,25 +112,25 @@ def live() -> dict:
 
 
 @router.get("/health/ready", responses={503: {"model": ErrorBody}})
-def ready(request: Request):
+def ready(request: Request, core: Core):
     """Ready once a model is loaded, until SIGTERM (503 while draining)."""
-    reason = _core(request).not_ready()
+    reason = core.not_ready()
     if reason is not None:
         return JSONResponse(status_code=503, content={"ready": False, "error": reason})
     return {"ready": True}
 
 
 @router.get("/models/{name}", responses={404: {"model": ErrorBody}})
-def model_metadata(name: str, request: Request) -> dict:
+def model_metadata(name: str, request: Request, core: Core) -> dict:
     """Inputs and outputs of a model."""
-    name, policy = _core(request).find_model(name)
+    name, policy = core.find_model(name)
     return {"name": name, "versions": [MODEL_VERSION], "platform": PLATFORM, **tensor_metadata(policy)}
 
 
 @router.get("/models/{name}/ready", responses={404: {"model": ErrorBody}})
-def model_ready(name: str, request: Request) -> dict:
+def model_ready(name: str, request: Request, core: Core) -> dict:
     """A loaded model is ready."""
-    name, _ = _core(request).find_model(name)
+    name, _ = core.find_model(name)
     return {"name": name, "ready": True}
 
 
@@ -205,9 +201,8 @@ def infer_reply(request: InferRequest, done) -> tuple[bytes, bytes]:
         }
     },
 )
-async def infer(request: Request, name: str) -> Response:
+async def infer(request: Request, core: Core, name: str) -> Response:
     """Actions for the observations in the one input tensor (JSON, or Triton's binary extension)."""
-    core = _core(request)
     body, binary = parse_infer_request(await request.body(), request.headers.get("inference-header-content-length"))
     params, tensor = body.parameters, body.inputs[0]
     done = await core.act(
