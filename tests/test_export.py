@@ -180,7 +180,7 @@ def test_offline_evaluation_grid(tiny_model):
     assert [(r["steps"], r["candidates"], r["nfe"]) for r in rows] == [(1, 1, 1), (4, 1, 7)]
     assert all(sum(r["goals"].values()) == 2 and 0 <= r["full_length"] <= 1 for r in rows)  # MultiGoal-v0 visits
     bad = run_module("training.evaluate", str(tiny_model.parent / "missing"))
-    assert bad.returncode == 2 and "cannot read model.json" in bad.stderr
+    assert bad.returncode == 2 and "missing: no model.json" in bad.stderr and "Traceback" not in bad.stderr
     for args, message in [
         (["--steps", "1", "0"], "--steps must be at least 1"),
         (["--candidates", "0"], "--candidates must be at least 1"),
