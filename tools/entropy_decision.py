@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.prefix_decision import ONE_STEP_SHARE, final_returns
+from tools.prefix_decision import ONE_STEP_SHARE, final_returns, sac_check, sac_returns
 from training.run.config import CONFIG_FILE
 from training.run.metrics import METRICS_FILE, read_metrics
 
@@ -179,7 +179,7 @@ def table(grid: dict, seeds: list[int]) -> list[str]:
                 f"| {task} | {arm[0]} | {arm[1]} | {std_mean:.1f} +- {std_std:.1f} | {one_mean:.1f} +- {one_std:.1f} "
                 f"| {one_mean / std_mean:.2f} | {per_seed} | {'-' if goals is None else f'{goals:.2f}'} |"
             )
-        sac = [grid[task]["sac"][s]["sac"] for s in seeds if s in grid[task]["sac"]]
+        sac = sac_returns(grid, task, seeds)
         if sac:
             lines.append(
                 f"| {task} | SB3 SAC, mean action | - | {np.mean(sac):.1f} +- {np.std(sac):.1f} | - | - "
@@ -196,12 +196,7 @@ def goal_check(grid: dict, arm: tuple, seeds: list[int]) -> list[str]:
         share = one_mean / std_mean
         line = f"- {task}: one-step {one_mean:.1f} is {100 * share:.0f}% of standard "
         line += f"({'met' if share >= ONE_STEP_SHARE else 'NOT met'})"
-        sac = [grid[task]["sac"][s]["sac"] for s in seeds if s in grid[task]["sac"]]
-        if len(sac) == len(seeds):
-            line += f"; against SAC's mean {np.mean(sac):.1f}: {'met' if one_mean >= np.mean(sac) else 'NOT met'}"
-        else:
-            line += f"; SAC: {len(sac)} of {len(seeds)} seeds, not checked"
-        lines.append(line)
+        lines.append(line + sac_check(grid, task, seeds, one_mean))
     if MULTIGOAL in grid:
         for seed in seeds:
             goals = grid[MULTIGOAL][arm][seed]["goals"]

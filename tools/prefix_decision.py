@@ -80,6 +80,20 @@ def collect(runs: list[Path], seeds: list[int], step: int) -> tuple[dict, list[s
     return grid, missing
 
 
+def sac_returns(grid: dict, task: str, seeds: list[int]) -> list[float]:
+    """SAC's final returns on ``task``, for the seeds it has."""
+    return [grid[task]["sac"][s]["sac"] for s in seeds if s in grid[task]["sac"]]
+
+
+def sac_check(grid: dict, task: str, seeds: list[int], one_step_mean: float) -> str:
+    """The goal's SAC half for ``task``: one-step at least SAC's mean, checked only with
+    SAC runs of every seed."""
+    sac = sac_returns(grid, task, seeds)
+    if len(sac) < len(seeds):
+        return f"; SAC: {len(sac)} of {len(seeds)} seeds, not checked"
+    return f"; against SAC's mean {np.mean(sac):.1f}: {'met' if one_step_mean >= np.mean(sac) else 'NOT met'}"
+
+
 def scores(grid: dict, protocol: str) -> dict[str, float]:
     """Each variant's task-normalized score on ``protocol`` (the rule above)."""
     out = dict.fromkeys(VARIANTS, 0.0)
@@ -120,7 +134,7 @@ def report(grid: dict, seeds: list[int], step: int) -> str:
                 f"| {task} | {variant} | {std_.mean():.1f} +- {std_.std():.1f} | {one.mean():.1f} +- {one.std():.1f} "
                 f"| {one.mean() / std_.mean():.2f} | {per_seed} |"
             )
-        sac = [grid[task]["sac"][s]["sac"] for s in seeds if s in grid[task]["sac"]]
+        sac = sac_returns(grid, task, seeds)
         if sac:
             lines.append(
                 f"| {task} | SB3 SAC, mean action ({len(sac)} of the seeds) | {np.mean(sac):.1f} +- "
@@ -143,12 +157,7 @@ def report(grid: dict, seeds: list[int], step: int) -> str:
         share = one_mean / np.mean([r["standard"] for r in runs])
         kept = "met" if share >= ONE_STEP_SHARE else "NOT met"
         line = f"- {task}: one-step {one_mean:.1f} is {100 * share:.0f}% of standard ({kept})"
-        sac = [grid[task]["sac"][s]["sac"] for s in seeds if s in grid[task]["sac"]]
-        if len(sac) == len(seeds):
-            line += f"; against SAC's mean {np.mean(sac):.1f}: {'met' if one_mean >= np.mean(sac) else 'NOT met'}"
-        else:
-            line += f"; SAC: {len(sac)} of {len(seeds)} seeds, not checked"
-        lines.append(line)
+        lines.append(line + sac_check(grid, task, seeds, one_mean))
     return "\n".join(lines)
 
 
