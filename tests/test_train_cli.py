@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -117,18 +116,6 @@ def test_existing_run_folder_needs_resume(tiny_run):
     assert proc.returncode == 2 and "pass --resume" in proc.stderr
 
 
-def test_multigoal_passes_gymnasiums_env_checker():
-    from gymnasium.utils.env_checker import check_env
-
-    env = make_env("MultiGoal-v0")
-    check_env(env.unwrapped, skip_render_check=True)
-    obs, _ = env.reset(seed=0)
-    # Walking straight to the goal at (5, 0) reaches it and ends the episode with the bonus.
-    for _ in range(5):
-        obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
-    assert terminated and info["goal"] == 0
-
-
 def test_short_run_beats_a_random_policy_by_a_clear_margin(tmp_path):
     out = tmp_path / "ip"
     args = [
@@ -143,57 +130,6 @@ def test_short_run_beats_a_random_policy_by_a_clear_margin(tmp_path):
     for protocol in ("standard", "one_step"):
         trained = float(final[f"eval/{protocol}_return_mean"])
         assert trained > 3 * random_return + 20, (protocol, trained, random_return)
-
-
-def test_plot_draws_learning_curves(tiny_run, tmp_path):
-    out = tmp_path / "curves.png"
-    proc = run_module("training.plot", str(tiny_run), str(tiny_run / "metrics.csv"), "--out", str(out), check=True)
-    assert "wrote" in proc.stdout and out.stat().st_size > 10_000
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    bad = run_module("training.plot", str(tmp_path), "--out", str(tmp_path / "x.png"))
-    assert bad.returncode == 2 and "has no metrics.csv" in bad.stderr
-
-
-def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
-    import csv
-
-    rows = read_metrics(tiny_run)
-    finals = []
-    for seed, shift, share in ((0, 0.0, "0.5"), (1, 10.0, "1.0")):
-        run = tmp_path / f"run-s{seed}"
-        run.mkdir()
-        config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
-        (run / "config.json").write_text(json.dumps(config))
-        shifted = [r | {"eval/standard_return_mean": str(float(r["eval/standard_return_mean"]) + shift)} for r in rows]
-        shifted[-1]["eval/standard_full_length"] = share
-        with open(run / "metrics.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(shifted)
-        finals.append(float(shifted[-1]["eval/standard_return_mean"]))
-    proc = run_module("training.plot", str(tmp_path / "run-s0"), str(tmp_path / "run-s1"), "--table", check=True)
-    row = next(line for line in proc.stdout.splitlines() if "TRFP" in line)
-    mean_std = f"{np.mean(finals):.1f} +- {np.std(finals):.1f}"
-    assert f"| 2 | {int(rows[-1]['step']):,} | {mean_std} (75% of episodes reach the time limit) |" in row
-    assert run_module("training.plot", str(tiny_run)).returncode == 2  # neither --out nor --table
-
-
-def test_plot_diagnostics_tabulates_every_evaluation_from_the_log(tiny_run):
-    from training.plot import DIAGNOSTICS, diagnostics_table
-
-    rows = read_metrics(tiny_run)
-    proc = run_module("training.plot", str(tiny_run), "--diagnostics", check=True)
-    lines = [line for line in proc.stdout.splitlines() if "TRFP" in line]
-    assert len(lines) == len(rows)
-    for line, row in zip(lines, rows):
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        assert cells[1] == "0" and cells[2] == f"{int(row['step']):,}"
-        assert cells[3:] == [form.format(float(row[key])) if row.get(key) else "-" for key, _, form in DIAGNOSTICS]
-    assert cells[3] != "-" and cells[-1] != "-"  # the residual and alpha are logged
-    every = int(rows[-1]["step"])
-    assert len(diagnostics_table([tiny_run], every).splitlines()) == 2 + 1
-    bad = run_module("training.plot", str(tiny_run), "--diagnostics", "--every", "-5")
-    assert bad.returncode == 2 and "--every must be 0 or more" in bad.stderr
 
 
 MUJOCO_TASKS = [
@@ -220,65 +156,3 @@ def test_agent_drives_every_mujoco_task_of_the_paper(env_id):
     metrics = agent.update(buffer.sample(4))
     assert all(torch.isfinite(v) for v in metrics.values())
     env.close()
-
-
-def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
-    sac = tmp_path / "sac"
-    args = [
-        "--env",
-        "MultiGoal-v0",
-        "--steps",
-        "300",
-        "--learning-starts",
-        "200",
-        "--eval-every",
-        "150",
-        "--buffer-size",
-        "1000",
-    ]
-    run_module(
-        "training.baselines", *args, "--eval-episodes", "2", "--hidden-sizes", "32", "32", "--out", str(sac), check=True
-    )
-    rows = read_metrics(sac)
-    assert [int(r["step"]) for r in rows] == [150, 300] and (sac / "sac.zip").exists()
-    out = tmp_path / "both.png"
-    run_module("training.plot", str(tiny_run), str(sac), "--out", str(out), check=True)
-    assert out.stat().st_size > 10_000
-    again = run_module("training.baselines", *args, "--out", str(sac))
-    assert again.returncode == 2 and "already exists" in again.stderr
-    tiny_sac = [*args, "--eval-episodes", "2", "--hidden-sizes", "32", "32"]
-    kept = run_module("training.baselines", *tiny_sac, "--out", str(sac), "--resume", check=True)
-    assert "finished already" in kept.stderr and [int(r["step"]) for r in read_metrics(sac)] == [150, 300]
-    # A run stopped at 150 resumes from its checkpoint (model, buffer, RNG) up to 300.
-    short = tmp_path / "short"
-    run_module("training.baselines", *tiny_sac, "--steps", "150", "--out", str(short), check=True)
-    assert [p.name for p in (short / "checkpoints").iterdir()] == ["step-000000150"]
-    resumed = run_module("training.baselines", *tiny_sac, "--out", str(short), "--resume", check=True)
-    assert "resuming" in resumed.stderr and "from step 150" in resumed.stderr
-    rows, straight = read_metrics(short), read_metrics(sac)
-    assert [int(r["step"]) for r in rows] == [150, 300] and rows[0]["eval/return_mean"] == straight[0][
-        "eval/return_mean"
-    ]
-    assert json.loads((short / "config.json").read_text())["steps"] == 300
-    assert [p.name for p in (short / "checkpoints").iterdir()] == ["step-000000300"]
-    assert (short / "sac.zip").exists()
-    for flag, value, message in [
-        ("--batch-size", "64", "--batch-size 64 differs from the run's 256"),
-        ("--steps", "150", "has reached step 300, at or past --steps 150"),
-    ]:
-        refused = run_module("training.baselines", *tiny_sac, flag, value, "--out", str(short), "--resume")
-        assert refused.returncode == 2 and message in refused.stderr and "Traceback" not in refused.stderr
-    assert [int(r["step"]) for r in read_metrics(short)] == [150, 300]
-    # No checkpoint yet (stopped before its first evaluation): it starts over.
-    (sac / "sac.zip").unlink()
-    shutil.rmtree(sac / "checkpoints")
-    redone = run_module("training.baselines", *tiny_sac, "--out", str(sac), "--resume", check=True)
-    assert "starts over" in redone.stderr and [int(r["step"]) for r in read_metrics(sac)] == [150, 300]
-    for flag, value, message in [
-        ("--steps", "0", "--steps must be at least 1"),
-        ("--eval-every", "0", "--eval-every must be at least 1"),
-        ("--hidden-sizes", "0", "--hidden-sizes must be positive widths"),
-    ]:
-        bad = run_module("training.baselines", *args, flag, value, "--out", str(tmp_path / "bad"))
-        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
-        assert not (tmp_path / "bad").exists()

@@ -1,8 +1,11 @@
-"""envs.summarize: the one evaluation summary of trainer, offline evaluation, SAC and client."""
+"""envs: MultiGoal-v0 against gymnasium's checker, and envs.summarize, the one evaluation summary
+of trainer, offline evaluation, SAC and client."""
 
 from __future__ import annotations
 
-from envs import Episode, summarize
+import numpy as np
+
+from envs import Episode, make_env, summarize
 from model_format import EvalResult
 
 
@@ -16,3 +19,15 @@ def test_the_summary_is_an_eval_result_with_the_known_numbers():
     assert result.goals == {"0": 0, "1": 0, "2": 2, "3": 0, "none": 1}
     plain = summarize(episodes, steps=1, candidates=1, first_env_seed=7, time_limit=None, count_goals=False)
     assert plain["full_length"] is None and plain["goals"] is None
+
+
+def test_multigoal_passes_gymnasiums_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_env("MultiGoal-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    # Walking straight to the goal at (5, 0) reaches it and ends the episode with the bonus.
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
+    assert terminated and info["goal"] == 0

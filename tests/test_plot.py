@@ -1,0 +1,61 @@
+"""training.plot: learning curves, the seeds' table and the diagnostics table from run logs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from tests.conftest import run_module
+from training.run.metrics import read_metrics
+
+
+def test_plot_draws_learning_curves(tiny_run, tmp_path):
+    out = tmp_path / "curves.png"
+    proc = run_module("training.plot", str(tiny_run), str(tiny_run / "metrics.csv"), "--out", str(out), check=True)
+    assert "wrote" in proc.stdout and out.stat().st_size > 10_000
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = run_module("training.plot", str(tmp_path), "--out", str(tmp_path / "x.png"))
+    assert bad.returncode == 2 and "has no metrics.csv" in bad.stderr
+
+
+def test_plot_table_gives_mean_and_std_over_seeds(tiny_run, tmp_path):
+    import csv
+
+    rows = read_metrics(tiny_run)
+    finals = []
+    for seed, shift, share in ((0, 0.0, "0.5"), (1, 10.0, "1.0")):
+        run = tmp_path / f"run-s{seed}"
+        run.mkdir()
+        config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
+        (run / "config.json").write_text(json.dumps(config))
+        shifted = [r | {"eval/standard_return_mean": str(float(r["eval/standard_return_mean"]) + shift)} for r in rows]
+        shifted[-1]["eval/standard_full_length"] = share
+        with open(run / "metrics.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(shifted)
+        finals.append(float(shifted[-1]["eval/standard_return_mean"]))
+    proc = run_module("training.plot", str(tmp_path / "run-s0"), str(tmp_path / "run-s1"), "--table", check=True)
+    row = next(line for line in proc.stdout.splitlines() if "TRFP" in line)
+    mean_std = f"{np.mean(finals):.1f} +- {np.std(finals):.1f}"
+    assert f"| 2 | {int(rows[-1]['step']):,} | {mean_std} (75% of episodes reach the time limit) |" in row
+    assert run_module("training.plot", str(tiny_run)).returncode == 2  # neither --out nor --table
+
+
+def test_plot_diagnostics_tabulates_every_evaluation_from_the_log(tiny_run):
+    from training.plot import DIAGNOSTICS, diagnostics_table
+
+    rows = read_metrics(tiny_run)
+    proc = run_module("training.plot", str(tiny_run), "--diagnostics", check=True)
+    lines = [line for line in proc.stdout.splitlines() if "TRFP" in line]
+    assert len(lines) == len(rows)
+    for line, row in zip(lines, rows):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == "0" and cells[2] == f"{int(row['step']):,}"
+        assert cells[3:] == [form.format(float(row[key])) if row.get(key) else "-" for key, _, form in DIAGNOSTICS]
+    assert cells[3] != "-" and cells[-1] != "-"  # the residual and alpha are logged
+    every = int(rows[-1]["step"])
+    assert len(diagnostics_table([tiny_run], every).splitlines()) == 2 + 1
+    bad = run_module("training.plot", str(tiny_run), "--diagnostics", "--every", "-5")
+    assert bad.returncode == 2 and "--every must be 0 or more" in bad.stderr
