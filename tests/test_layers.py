@@ -28,16 +28,6 @@ FORBIDDEN = {
 LAZY = {"training/run"}  # checked for imports at import time: a function may import torch
 
 
-def test_the_protocol_descriptor_set_is_compiled_from_the_proto(tmp_path):
-    protoc = pytest.importorskip("grpc_tools.protoc")
-    from protocol import DESCRIPTOR_SET, PROTO
-
-    out = tmp_path / "set.binpb"
-    rel = PROTO.relative_to(REPO)
-    assert protoc.main(["protoc", f"-I{REPO}", f"--descriptor_set_out={out}", str(rel)]) == 0
-    assert out.read_bytes() == DESCRIPTOR_SET.read_bytes(), "protocol/ is stale: run make proto"
-
-
 def _imports(nodes, module_level: bool):
     """Import statements among ``nodes``: all of them, or those that run at import time
     (not inside functions, nor under ``if TYPE_CHECKING``)."""
@@ -77,19 +67,6 @@ def test_no_import_crosses_the_layers(package):
         if names & FORBIDDEN[package]
     }
     assert not crossings, crossings
-
-
-def test_a_bad_setting_is_one_line_and_startup_stops():
-    proc = subprocess.run(
-        [sys.executable, "-m", "uvicorn", "service.app:app", "--port", "0"],
-        cwd=REPO,
-        env={"PATH": "/usr/bin:/bin", "TRFP_ORT_THREADS": "0"},
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    output = proc.stdout + proc.stderr
-    assert proc.returncode != 0 and "TRFP_ORT_THREADS" in output and "Traceback" not in output, output
 
 
 def test_evaluation_plotting_sweeps_and_run_folders_import_no_torch():

@@ -260,3 +260,13 @@ def test_a_taken_grpc_port_stops_startup_in_one_line(model_dir):
         )
     output = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "TRFP_GRPC_PORT" in output and "Traceback" not in output, output
+
+
+def test_the_protocol_descriptor_set_is_compiled_from_the_proto(tmp_path):
+    protoc = pytest.importorskip("grpc_tools.protoc")
+    from protocol import DESCRIPTOR_SET, PROTO
+
+    out = tmp_path / "set.binpb"
+    rel = PROTO.relative_to(REPO)
+    assert protoc.main(["protoc", f"-I{REPO}", f"--descriptor_set_out={out}", str(rel)]) == 0
+    assert out.read_bytes() == DESCRIPTOR_SET.read_bytes(), "protocol/ is stale: run make proto"
