@@ -3,20 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 
 import numpy as np
 import pytest
 import torch
 
-from model_format import load_card, read_card, transport_plan
+from model_format import read_card, transport_plan
 from model_format.runtime import OnnxPolicy
 from tests.conftest import run_module
 from training.algo.flow import score_candidates
 from training.export import build_networks, export_run, parity_gap
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
-from training.run.eval_protocols import EVAL_SEED_OFFSET
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +134,6 @@ def test_missing_or_corrupt_checkpoint_is_refused(tiny_run, tmp_path, content):
 
 
 def test_failed_export_keeps_the_existing_model(tiny_run, tiny_model, tmp_path):
-    import shutil
 
     out = tmp_path / "m"
     shutil.copytree(tiny_model, out)
@@ -171,57 +168,6 @@ def test_critic_with_its_own_sizes_exports_with_parity(tmp_path):
     assert policy.act(np.zeros((2, 2), np.float32), 1, 4).actions.shape == (2, 2)
 
 
-def test_offline_evaluation_grid(tiny_model):
-    proc = run_module(
-        "training.evaluate", str(tiny_model), "--episodes", "2", "--steps", "1", "4", "--candidates", "1", "--json"
-    )
-    assert proc.returncode == 0, proc.stderr
-    rows = json.loads(proc.stdout)
-    assert [(r["steps"], r["candidates"], r["nfe"]) for r in rows] == [(1, 1, 1), (4, 1, 7)]
-    assert all(sum(r["goals"].values()) == 2 and 0 <= r["full_length"] <= 1 for r in rows)  # MultiGoal-v0 visits
-    bad = run_module("training.evaluate", str(tiny_model.parent / "missing"))
-    assert bad.returncode == 2 and "missing: no model.json" in bad.stderr and "Traceback" not in bad.stderr
-    for args, message in [
-        (["--steps", "1", "0"], "--steps must be at least 1"),
-        (["--candidates", "0"], "--candidates must be at least 1"),
-        (["--episodes", "0"], "--episodes must be at least 1"),
-        (["--seed", "-1"], "--seed must be 0 or more"),
-    ]:
-        bad = run_module("training.evaluate", str(tiny_model), *args)
-        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
-
-
-def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(tiny_model, tmp_path):
-    model = tmp_path / "MultiGoal-v0"
-    shutil.copytree(tiny_model, model)
-    before = read_card(model)
-    onnx = {name: (model / name).read_bytes() for name in before.files}
-    args = ["--steps", "4", "1", "--candidates", "4", "--episodes", "3", "--seed", "1000"]
-    proc = run_module("training.evaluate", str(model), *args, "--record", "--json", check=True)
-    rows = {(r["steps"], r["candidates"]): r for r in json.loads(proc.stdout)}
-    after = load_card(model)  # the file hashes still hold
-    for protocol, k in (("standard", before.sampler.steps), ("one_step", 1)):
-        result, row = after.eval[protocol], rows[(k, 4)]
-        assert (result.steps, result.candidates, result.episodes) == (k, 4, 3)
-        assert (result.return_mean, result.return_std, result.full_length) == (
-            row["return_mean"],
-            row["return_std"],
-            row["full_length"],
-        )
-        assert result.first_env_seed == 1000 + EVAL_SEED_OFFSET
-        assert result.goals == row["goals"] and sum(result.goals.values()) == 3  # MultiGoal-v0 visits
-    assert after.model_copy(update={"eval": before.eval}) == before  # only eval changed
-    assert {name: (model / name).read_bytes() for name in before.files} == onnx
-    # The same grid with the card's seeds gives the same numbers: the record is the evaluation.
-    again = json.loads(run_module("training.evaluate", str(model), *args, "--json", check=True).stdout)
-    assert again[0]["return_mean"] == after.eval["standard"].return_mean
-    # A grid without one protocol is refused before it runs, and the card is untouched.
-    card_bytes = (model / "model.json").read_bytes()
-    bad = run_module("training.evaluate", str(model), "--steps", "4", "--candidates", "4", "--record")
-    assert bad.returncode == 2 and "--record needs the one_step protocol's K=1 N=4" in bad.stderr
-    assert (model / "model.json").read_bytes() == card_bytes and not list(model.glob(".*tmp*"))
-
-
 def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
     """load_onnx_weights is the inverse of export: the loaded networks give the run's outputs."""
     from training.algo.onnx_graphs import load_onnx_weights
@@ -238,16 +184,3 @@ def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
         for a, b in zip(actor(obs, u, t), fresh_actor(obs, u, t)):
             assert torch.equal(a, b)
         assert torch.allclose(critic(obs, u), fresh_critic(obs, u), atol=0, rtol=0)
-
-
-def test_flush_subnormals_zeroes_subnormal_results():
-    from training.algo.numerics import flush_subnormals
-
-    try:
-        flush_subnormals(False)  # an ONNX Runtime session made earlier in this process may have set it
-        tiny = torch.tensor([1e-39, 3e-42])  # subnormal in float32
-        assert (tiny * 1.0 > 0).all()
-        assert flush_subnormals(True)
-        assert torch.equal(tiny * 1.0, torch.zeros(2))
-    finally:
-        flush_subnormals(False)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
 import pytest
 
 from tests.conftest import REPO, run_module
+from training.run.checkpoint import load_checkpoint
 
 MODEL = "MultiGoal-v0"
 
@@ -195,3 +197,21 @@ def test_prefix_decision_decides_nothing_on_part_of_the_grid(tmp_path):
     (tmp_path / "notarun").mkdir()
     proc = run_module("tools.prefix_decision", str(tmp_path / "notarun"))
     assert proc.returncode == 2 and "is not a run folder" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_log_density_spread_repeats_the_logged_draw(tiny_run):
+    proc = run_module("tools.log_density_spread", str(tiny_run), "--draws", "4", check=True)
+    cells = [c.strip() for c in proc.stdout.splitlines()[2].strip("|").split("|")]
+    assert cells[:3] == [tiny_run.name, f"{load_checkpoint(tiny_run)[0].step:,}", "4"]
+    for cell in cells[3:5]:  # "mean +- std (min, max)" of the draws
+        mean, rest = cell.split(" +- ")
+        std, lo, hi = (float(x) for x in rest.replace("(", "").replace(")", "").replace(",", "").split())
+        assert std > 0 and lo <= float(mean) <= hi, cell  # independent draws differ
+    median, quantile, lowest = (float(x) for x in cells[5].split(", "))
+    assert lowest <= quantile <= median and math.isfinite(float(cells[6]))
+    for args, message in (
+        ((str(REPO / "models" / "MultiGoal-v0"),), "is not a run folder"),
+        ((str(tiny_run), "--draws", "1"), "--draws must be 2 or more"),
+    ):
+        bad = run_module("tools.log_density_spread", *args)
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,61 @@
+"""training.evaluate: a model folder offline over a K x N grid, and recording into its card."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from model_format import load_card, read_card
+from tests.conftest import run_module
+from training.run.eval_protocols import EVAL_SEED_OFFSET
+
+
+def test_offline_evaluation_grid(tiny_model):
+    proc = run_module(
+        "training.evaluate", str(tiny_model), "--episodes", "2", "--steps", "1", "4", "--candidates", "1", "--json"
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)
+    assert [(r["steps"], r["candidates"], r["nfe"]) for r in rows] == [(1, 1, 1), (4, 1, 7)]
+    assert all(sum(r["goals"].values()) == 2 and 0 <= r["full_length"] <= 1 for r in rows)  # MultiGoal-v0 visits
+    bad = run_module("training.evaluate", str(tiny_model.parent / "missing"))
+    assert bad.returncode == 2 and "missing: no model.json" in bad.stderr and "Traceback" not in bad.stderr
+    for args, message in [
+        (["--steps", "1", "0"], "--steps must be at least 1"),
+        (["--candidates", "0"], "--candidates must be at least 1"),
+        (["--episodes", "0"], "--episodes must be at least 1"),
+        (["--seed", "-1"], "--seed must be 0 or more"),
+    ]:
+        bad = run_module("training.evaluate", str(tiny_model), *args)
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(tiny_model, tmp_path):
+    model = tmp_path / "MultiGoal-v0"
+    shutil.copytree(tiny_model, model)
+    before = read_card(model)
+    onnx = {name: (model / name).read_bytes() for name in before.files}
+    args = ["--steps", "4", "1", "--candidates", "4", "--episodes", "3", "--seed", "1000"]
+    proc = run_module("training.evaluate", str(model), *args, "--record", "--json", check=True)
+    rows = {(r["steps"], r["candidates"]): r for r in json.loads(proc.stdout)}
+    after = load_card(model)  # the file hashes still hold
+    for protocol, k in (("standard", before.sampler.steps), ("one_step", 1)):
+        result, row = after.eval[protocol], rows[(k, 4)]
+        assert (result.steps, result.candidates, result.episodes) == (k, 4, 3)
+        assert (result.return_mean, result.return_std, result.full_length) == (
+            row["return_mean"],
+            row["return_std"],
+            row["full_length"],
+        )
+        assert result.first_env_seed == 1000 + EVAL_SEED_OFFSET
+        assert result.goals == row["goals"] and sum(result.goals.values()) == 3  # MultiGoal-v0 visits
+    assert after.model_copy(update={"eval": before.eval}) == before  # only eval changed
+    assert {name: (model / name).read_bytes() for name in before.files} == onnx
+    # The same grid with the card's seeds gives the same numbers: the record is the evaluation.
+    again = json.loads(run_module("training.evaluate", str(model), *args, "--json", check=True).stdout)
+    assert again[0]["return_mean"] == after.eval["standard"].return_mean
+    # A grid without one protocol is refused before it runs, and the card is untouched.
+    card_bytes = (model / "model.json").read_bytes()
+    bad = run_module("training.evaluate", str(model), "--steps", "4", "--candidates", "4", "--record")
+    assert bad.returncode == 2 and "--record needs the one_step protocol's K=1 N=4" in bad.stderr
+    assert (model / "model.json").read_bytes() == card_bytes and not list(model.glob(".*tmp*"))
