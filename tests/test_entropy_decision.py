@@ -88,6 +88,8 @@ def test_nothing_is_decided_on_part_of_the_grid_across_precisions_or_with_a_run_
     proc = run_module("tools.entropy_decision", *fp32[:-1])  # the last: MultiGoal-v0 tail/separate seed 2
     assert proc.returncode == 1 and "- MultiGoal-v0 tail/separate seed 2" in proc.stdout
     assert "Accounting" not in proc.stdout
+    proc = run_module("tools.entropy_decision", *[f for f in fp32 if "MultiGoal" not in f])
+    assert proc.returncode == 1 and "- MultiGoal-v0 surrogate/shared seed 0" in proc.stdout  # the veto needs it
     proc = run_module("tools.entropy_decision", *fp32[:-1], bf16[-1])
     assert proc.returncode == 2 and "different precisions (bf16, fp32)" in proc.stderr
     proc = run_module("tools.entropy_decision", *fp32, bf16[-1])

@@ -96,6 +96,8 @@ def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) 
             if returns is not None:
                 grid[env][arm][seed] = returns
     arms = [(a, p) for a in ACCOUNTINGS for p in PREFIXES]
+    if grid and MULTIGOAL not in grid:  # the veto needs it: every arm counts as missing there
+        grid[MULTIGOAL] = defaultdict(dict)
     missing = [
         f"{task} {a}/{p} seed {seed}"
         for task in sorted(grid)
