@@ -100,14 +100,14 @@ async def paced(run: Run, send) -> None:
         await asyncio.sleep(max(0.0, next_at - time.monotonic()))
 
 
-async def with_retries(run: Run, transport: str, attempt) -> None:
-    """One request: ``attempt()`` gives (outcome, replica, kind); a failure with a kind (one
+async def with_retries(run: Run, transport: str, send_once) -> None:
+    """One request: ``send_once()`` gives (outcome, replica, kind); a failure with a kind (one
     the clients retry) is tried again as ``clients.retry.Retry`` schedules it, the others
     are final. Recorded once, its latency all tries long, with the retries it took."""
     delays, retries = Retry(run.args.retries, run.args.backoff).delays(), []
     sent, started = time.time(), time.perf_counter()
     while True:
-        outcome, instance, kind = await attempt()
+        outcome, instance, kind = await send_once()
         delay = next(delays, None) if kind is not None else None
         if delay is None:
             break
@@ -116,7 +116,7 @@ async def with_retries(run: Run, transport: str, attempt) -> None:
     run.records.append(Record(transport, sent, time.perf_counter() - started, outcome, instance, tuple(retries)))
 
 
-async def http_attempt(run: Run, key: tuple, sent, answer) -> tuple[str, str, str | None]:
+async def http_try(run: Run, key: tuple, sent, answer) -> tuple[str, str, str | None]:
     """One try of an HTTP request (the coroutine ``sent``): (outcome, replica, the kind of
     failure if the clients retry it); ``answer(reply)`` is what a 200 is checked by."""
     try:
@@ -145,7 +145,7 @@ async def http_client(run: Run, i: int) -> None:
                 return json.dumps(reply.json()["action"]).encode()
 
             await with_retries(
-                run, "http", lambda: http_attempt(run, ("http", seed), client.post("/act", content=body), answer)
+                run, "http", lambda: http_try(run, ("http", seed), client.post("/act", content=body), answer)
             )
 
         await paced(run, send)
@@ -162,11 +162,11 @@ async def heavy_client(run: Run, i: int) -> None:
             seed = 10_000 + i * SEEDS + k % SEEDS
             params = {"model": args.model, "seed": seed, **HEAVY_PARAMS}
 
-            def attempt(seed=seed, params=params):
+            def send_once(seed=seed, params=params):
                 sent = client.post("/act/raw", content=body, params=params)
-                return http_attempt(run, ("heavy", seed), sent, lambda reply: reply.content)
+                return http_try(run, ("heavy", seed), sent, lambda reply: reply.content)
 
-            await with_retries(run, "http heavy", attempt)
+            await with_retries(run, "http heavy", send_once)
             k += 1
 
 
@@ -191,7 +191,7 @@ async def grpc_client(run: Run, i: int) -> None:
             seed = i * SEEDS + k % SEEDS
             request.parameters["seed"].int64_param = seed
 
-            async def attempt() -> tuple[str, str, str | None]:
+            async def send_once() -> tuple[str, str, str | None]:
                 try:
                     call = infer(request, metadata=metadata, timeout=30)
                     reply = await call
@@ -202,7 +202,7 @@ async def grpc_client(run: Run, i: int) -> None:
                     return "empty", instance, None
                 return run.check(("grpc", seed), reply.raw_output_contents[0]), instance, None
 
-            await with_retries(run, "grpc", attempt)
+            await with_retries(run, "grpc", send_once)
 
         await paced(run, send)
 

@@ -95,7 +95,7 @@ def test_retries_are_bounded_and_can_be_turned_off(http_proxy):
 
 
 def test_unavailable_over_grpc_is_sent_again(grpc_proxy):
-    # gRPC waits a little between two connection attempts of a channel (measured: 0.4-0.6 s
+    # gRPC waits a little between two connection tries of a channel (measured: 0.4-0.6 s
     # to get past two dropped connections): more retries than the default, to be sure.
     with RemotePolicy(grpc_proxy.target, transport="grpc", model="MultiGoal-v0", retries=10, **FAST) as policy:
         expected = policy.predict(OBS, seed=2)
