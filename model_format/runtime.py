@@ -60,13 +60,44 @@ _UNSEEDED: dict[int, np.random.Generator] = {}
 
 
 def unseeded_rng() -> np.random.Generator:
-    """One generator per process for unseeded requests (a fresh one per request costs
-    ~40 us of OS entropy; keyed by pid so forked workers do not share a stream). numpy's
-    bit generators hold a lock, so threads may share it."""
+    """One generator per process for the seeds of unseeded requests (a fresh one per
+    request costs ~40 us of OS entropy; keyed by pid so forked workers do not share a
+    stream). numpy's bit generators hold a lock, so threads may share it."""
     pid = os.getpid()
     if pid not in _UNSEEDED:
         _UNSEEDED[pid] = np.random.default_rng()
     return _UNSEEDED[pid]
+
+
+# The seed -> noise rule (docs/model-format.md, "How the service turns a seed into noise"):
+# SplitMix64 (Steele, Lea and Flood 2014; Vigna's splitmix64.c) is counter based, so the
+# c-th number of every row of a batch is computed at once, and it is a few lines of
+# 64-bit integer arithmetic in any language.
+SPLITMIX_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_TWO_TO_MINUS_32 = 2.0**-32
+_U64 = 2**64
+
+
+def splitmix64(seeds: np.ndarray, count: int) -> np.ndarray:
+    """The first ``count`` outputs of SplitMix64 started from each seed: [len(seeds), count]
+    uint64, output c = mix(seed + (c + 1) * gamma) (all arithmetic modulo 2**64)."""
+    z = seeds[:, None] + (np.arange(1, count + 1, dtype=np.uint64) * SPLITMIX_GAMMA)[None, :]
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+def standard_normals(words: np.ndarray) -> np.ndarray:
+    """One standard normal per 64-bit word, by Box-Muller's cosine branch, rounded to float32.
+
+    The high 32 bits give u1 = (hi + 1) / 2**32 in (0, 1] (log never sees 0), the low 32
+    bits u2 = lo / 2**32 in [0, 1); z = sqrt(-2 ln u1) cos(2 pi u2), in float64. The cosine
+    branch alone is exactly normal (radius and angle are independent); |z| <= 6.66.
+    """
+    u1 = ((words >> np.uint64(32)).astype(np.float64) + 1.0) * _TWO_TO_MINUS_32
+    u2 = (words & np.uint64(0xFFFFFFFF)).astype(np.float64) * _TWO_TO_MINUS_32
+    return (np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)).astype(np.float32)
 
 
 def draw_noise(
@@ -74,21 +105,20 @@ def draw_noise(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Base noise u0 [B, N, A] and tail noise [n_tail, B, N, A], float32.
 
-    With a seed, row ``i`` draws from ``seed + i``, so a batch gives the same actions as
-    single requests with seeds ``seed, seed + 1, ...``.
+    Row ``i`` takes the first ``N * A * (1 + n_tail)`` numbers of SplitMix64 started from
+    ``(seed + i) mod 2**64``: u0[i] in (candidate, dim) order, then the tail steps' noise
+    in (step, candidate, dim) order. So a batch with seed S gives the same actions as
+    single requests with seeds S, S + 1, ... Without a seed, S is drawn from the process
+    generator and the same rule applies.
     """
     if seed is None:
-        rng = unseeded_rng()
-        u0 = rng.standard_normal((batch, candidates, act_dim), dtype=np.float32)
-        eps = rng.standard_normal((tail_steps, batch, candidates, act_dim), dtype=np.float32)
-        return u0, eps
-    u0 = np.empty((batch, candidates, act_dim), np.float32)
-    eps = np.empty((tail_steps, batch, candidates, act_dim), np.float32)
-    for i in range(batch):
-        rng = np.random.default_rng(seed + i)
-        u0[i] = rng.standard_normal((candidates, act_dim), dtype=np.float32)
-        eps[:, i] = rng.standard_normal((tail_steps, candidates, act_dim), dtype=np.float32)
-    return u0, eps
+        seed = int(unseeded_rng().integers(0, _U64, dtype=np.uint64))
+    per_row = candidates * act_dim
+    rows = (np.arange(batch, dtype=np.uint64) + np.uint64(seed % _U64)) if batch else np.zeros(0, np.uint64)
+    normals = standard_normals(splitmix64(rows, per_row * (1 + tail_steps)))
+    u0 = normals[:, :per_row].reshape(batch, candidates, act_dim)
+    eps = normals[:, per_row:].reshape(batch, tail_steps, candidates, act_dim).transpose(1, 0, 2, 3)
+    return u0, np.ascontiguousarray(eps)
 
 
 # Calls with at least this many actor evaluations (rows x candidates x steps) use the
