@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import time
@@ -67,6 +68,34 @@ def test_a_tiny_sweep_interrupted_and_resumed_finishes_every_trial_once(tmp_path
     assert "| MultiGoal-v0 shared | 2 |" in table and "| MultiGoal-v0 separate | 2 |" in table
     figure = run_module("training.plot", str(storage), "--out", str(tmp_path / "curves.png"), check=True)
     assert "wrote" in figure.stdout and (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_sigterm_to_the_sweep_lets_the_running_trial_write_its_stop_checkpoint(tmp_path):
+    # A budget that cannot finish and no periodic checkpoint: the only checkpoint the trial
+    # can have is the one it writes when the sweep stops it.
+    long_sweep = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("steps = 600", "steps = 1000000")
+    long_sweep = long_sweep.replace("checkpoint_every = 100", "checkpoint_every = 1000000").replace(
+        "eval_every = 300", "eval_every = 1000000"
+    )
+    sweep, storage = tmp_path / "long.toml", tmp_path / "storage"
+    sweep.write_text(long_sweep.split("[variants.separate]")[0])
+    args = ["-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1", "--cpus", "1"]
+    driver = subprocess.Popen([PYTHON, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = storage / "MultiGoal-v0-shared-s0" / "log.txt"
+    deadline = time.time() + 240
+    while (
+        time.time() < deadline and driver.poll() is None and "step/s" not in (log.read_text() if log.exists() else "")
+    ):
+        time.sleep(0.5)  # the trainer is past its start-up and stepping
+    driver.send_signal(signal.SIGTERM)
+    _, err = driver.communicate(timeout=300)
+    assert driver.returncode == 130, err[-2000:]
+    trial = storage / "MultiGoal-v0-shared-s0"
+    stopped_at = re.search(r"stopped at step (\d+)", log.read_text())
+    assert stopped_at, log.read_text()[-2000:]
+    manifest = json.loads((trial / "checkpoint" / "manifest.json").read_text())
+    assert manifest["step"] == int(stopped_at.group(1)) > 0
+    assert json.loads((trial / "trial.json").read_text())["status"] == "stopped"
 
 
 def test_a_fresh_sweep_folder_runs_its_sac_trials_too(tmp_path):

@@ -36,6 +36,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -204,15 +205,26 @@ def _trial_process_setup() -> None:
         pass
 
 
+# How long a stopping sweep waits for its trials to write their stop checkpoints (an
+# evaluation in progress finishes first: a few minutes on the largest tasks here).
+STOP_TIMEOUT_S = 600.0
+
+
 def run_trial(trial: Trial, repo: str) -> dict:
-    """Run one trial to the end (resuming it); returns its status and last log lines."""
+    """Run one trial to the end (resuming it); returns its status and last log lines.
+
+    Cancelled by the sweep (``ray.cancel`` raises KeyboardInterrupt here), it sends the
+    trainer SIGTERM and waits for its stop checkpoint before returning: the trial is
+    ``stopped`` and the next run of the sweep resumes it where it stopped.
+    """
     folder = Path(trial.folder)
     folder.mkdir(parents=True, exist_ok=True)
     record = dataclasses.asdict(trial)
     atomic_write_text(folder / TRIAL_FILE, json.dumps(record | {"status": "running"}, indent=2))
     env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": repo}
+    stopped = False
     with open(folder / LOG_FILE, "ab") as log:
-        proc = subprocess.run(
+        proc = subprocess.Popen(
             [sys.executable, *trial.command()],
             cwd=repo,
             env=env,
@@ -220,11 +232,32 @@ def run_trial(trial: Trial, repo: str) -> dict:
             stderr=log,
             preexec_fn=_trial_process_setup,
         )
+        try:
+            while proc.poll() is None:  # a blocking wait() would not see the cancellation
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            stopped = True
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     tail = (folder / LOG_FILE).read_text(errors="replace").splitlines()[-5:]
-    status = "finished" if proc.returncode == 0 else "failed"
+    status = "finished" if proc.returncode == 0 and not stopped else "stopped" if stopped else "failed"
     done = record | {"status": status, "returncode": proc.returncode}
     atomic_write_text(folder / TRIAL_FILE, json.dumps(done, indent=2))
     return {"name": trial.name, "status": status, "returncode": proc.returncode, "tail": tail}
+
+
+def stop_trials(pending: list) -> None:
+    """Cancel the sweep's tasks and wait until the running ones have checkpointed: Ray's
+    shutdown alone would kill the trainers before they write their stop checkpoints."""
+    import ray
+
+    for ref in pending:
+        ray.cancel(ref)  # not force: a running task gets KeyboardInterrupt (run_trial)
+    ray.wait(pending, num_returns=len(pending), timeout=STOP_TIMEOUT_S)
 
 
 def progress_line(trial: Trial) -> str:
@@ -280,7 +313,7 @@ def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float, cpus:
     def interrupt(_signum, _frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, interrupt)  # SIGTERM as Ctrl-C: Ray shuts down, trials checkpoint
+    signal.signal(signal.SIGTERM, interrupt)  # SIGTERM as Ctrl-C: the trials checkpoint, then Ray shuts down
     try:
         while pending:
             done, _ = ray.wait(list(pending), timeout=refresh_s)
@@ -291,6 +324,11 @@ def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float, cpus:
             if block != shown:
                 print(block + "\n", flush=True)
                 shown = block
+    except KeyboardInterrupt:
+        print("stopping: the running trials write their checkpoints", file=sys.stderr, flush=True)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the wait short
+        stop_trials(list(pending))
+        raise
     finally:
         ray.shutdown()
     return results
