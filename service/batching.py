@@ -45,15 +45,19 @@ async def run_policy(
     deterministic: bool,
     inline_max_work: int = INLINE_MAX_WORK,
     heavy: asyncio.Semaphore | None = None,
+    work: int | None = None,
 ) -> Actions:
     """``policy.act_with_noise``: inline when small (returns without suspending), else in a
     worker thread (ONNX Runtime releases the GIL: the event loop keeps accepting requests).
+    ``work`` is the call's ``call_work``, when the caller has it already.
 
     ``heavy`` bounds the worker-thread calls running at once. A call holds its slot until
     its thread is done, even when the request waiting for it was dropped at its deadline
     (a running ONNX Runtime call cannot be stopped), so dropped work never piles up.
     """
-    if call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic) <= inline_max_work:
+    if work is None:
+        work = call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic)
+    if work <= inline_max_work:
         return policy.act_with_noise(obs, u0, eps, steps, deterministic)
     loop = asyncio.get_running_loop()
     if heavy is None:
@@ -88,13 +92,21 @@ class Batcher:
         self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
 
     async def act(
-        self, policy: OnnxPolicy, obs: np.ndarray, steps: int, candidates: int, deterministic: bool, seed: int | None
+        self,
+        policy: OnnxPolicy,
+        obs: np.ndarray,
+        steps: int,
+        candidates: int,
+        deterministic: bool,
+        seed: int | None,
+        work: int | None = None,
     ) -> Actions:
-        """This request's actions, computed in a shared call when others are waiting."""
+        """This request's actions, computed in a shared call when others are waiting
+        (``work``: the request's ``call_work``, when the caller has it already)."""
         u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
         if obs.shape[0] >= self.max_rows:  # nothing to merge with: run now, beside other calls
             self.calls += 1
-            return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy)
+            return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy, work)
         key = (id(policy), steps, candidates, deterministic)
         if key not in self._running and self.max_wait_s == 0:
             # Alone: run at once, without a queue or a task; requests that come while it
@@ -102,7 +114,9 @@ class Batcher:
             self.calls += 1
             self._running.add(key)
             try:
-                return await run_policy(policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy)
+                return await run_policy(
+                    policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy, work
+                )
             finally:
                 if self._queues.get(key):
                     asyncio.create_task(self._drain(key, policy, steps, deterministic))  # keeps the key running

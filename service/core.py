@@ -1,15 +1,18 @@
 """The transport-neutral acting core: authenticate, find the model, check the request, act.
 
-Every transport (``/act``, ``/act/raw``, the Open Inference Protocol) is a thin adapter
-that decodes its own body and calls ``ActingCore.act``; refusals are the domain errors of
-``service.errors``, never a transport's own exception types.
+Every transport (``/act`` and ``/act/raw`` in ``service.routes.act``, the Open Inference
+Protocol over HTTP and gRPC through ``service.tensors``) is a thin adapter that translates
+its own body into observations, with the domain checks here (``check_batch_size``,
+``check_width``), and calls ``ActingCore.act``; refusals are the domain errors of
+``service.errors``, never a transport's own exception types. Nothing here knows a content
+type, a header or a message class.
 """
 
 from __future__ import annotations
 
 import asyncio
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,12 +24,10 @@ from service.metrics import BATCH, NFE
 from service.registry import ModelRegistry
 from service.settings import Settings
 
-RAW_TYPE = "application/octet-stream"
 
-
-@dataclass(frozen=True)
-class Acted:
-    """What one request got: the settings it ran with and the actions."""
+class Acted(NamedTuple):
+    """What one request got: the settings it ran with and the actions (a tuple: a frozen
+    dataclass costs ~2 us per request to build)."""
 
     model: str
     steps: int
@@ -121,30 +122,37 @@ class ActingCore:
                 f"candidate); the limit is {self.settings.max_work} (TRFP_MAX_WORK): send fewer observations, "
                 "steps or candidates"
             )
-        run = self._run(policy, obs, steps, candidates, deterministic, seed, disconnected)
-        try:
-            # A small call runs on the event loop and returns at once: no deadline task for it
-            # (wait_for would cost a task and a loop turn on the hot path).
-            result = await (run if work <= INLINE_MAX_WORK else asyncio.wait_for(run, self.settings.request_timeout_s))
-        except TimeoutError:
-            raise DeadlineExceeded(
-                f"the request was still computing after {self.settings.request_timeout_s:g} s "
-                "(TRFP_REQUEST_TIMEOUT_S); send less work or retry later"
-            ) from None
+        if work <= INLINE_MAX_WORK:
+            # A small call runs on the event loop and returns at once: no disconnect check and
+            # no deadline task for it (wait_for would cost a task and a loop turn).
+            result = await self._compute(policy, obs, steps, candidates, deterministic, seed, work)
+        else:
+            try:
+                result = await asyncio.wait_for(
+                    self._run(policy, obs, steps, candidates, deterministic, seed, work, disconnected),
+                    self.settings.request_timeout_s,
+                )
+            except TimeoutError:
+                raise DeadlineExceeded(
+                    f"the request was still computing after {self.settings.request_timeout_s:g} s "
+                    "(TRFP_REQUEST_TIMEOUT_S); send less work or retry later"
+                ) from None
         check_outputs(policy, result, field, single=field == "observation")
         BATCH.observe(obs.shape[0])
         NFE.observe(result.nfe)
         return Acted(name, steps, candidates, deterministic, obs, result)
 
-    async def _run(self, policy, obs, steps, candidates, deterministic, seed, disconnected) -> Actions:
-        heavy = call_work(policy, obs.shape[0], steps, candidates, deterministic) > INLINE_MAX_WORK
-        if disconnected is not None and heavy:
-            if await disconnected():
-                raise ClientGone("the client disconnected before its work started")
+    async def _run(self, policy, obs, steps, candidates, deterministic, seed, work, disconnected) -> Actions:
+        """A heavy call: refused if the client has gone, then computed."""
+        if disconnected is not None and await disconnected():
+            raise ClientGone("the client disconnected before its work started")
+        return await self._compute(policy, obs, steps, candidates, deterministic, seed, work)
+
+    async def _compute(self, policy, obs, steps, candidates, deterministic, seed, work) -> Actions:
         if self.batcher is not None:
-            return await self.batcher.act(policy, obs, steps, candidates, deterministic, seed)
+            return await self.batcher.act(policy, obs, steps, candidates, deterministic, seed, work)
         u0, eps = policy.noise(obs.shape[0], steps, candidates, deterministic, seed)
-        return await run_policy(policy, obs, u0, eps, steps, deterministic, heavy=self.heavy)
+        return await run_policy(policy, obs, u0, eps, steps, deterministic, heavy=self.heavy, work=work)
 
 
 def check_outputs(policy: OnnxPolicy, result: Actions, field: str, single: bool) -> None:
@@ -166,51 +174,14 @@ def check_outputs(policy: OnnxPolicy, result: Actions, field: str, single: bool)
         )
 
 
-def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
-    """Validated float32 observations [B, obs_dim] from lists of numbers; refusals name the row."""
-    if len(rows) > settings.max_batch:
-        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {len(rows)}", field)
-    obs_dim = policy.card.obs_dim
-    for i, row in enumerate(rows):
-        if len(row) != obs_dim:
-            where = field if single else f"{field}.{i}"
-            raise InvalidInput(f"model {policy.name} expects {obs_dim} numbers per observation, got {len(row)}", where)
-    with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused below
-        obs = np.asarray(rows, dtype=np.float32)
-    if not np.isfinite(obs).all():
-        raise InvalidInput("observation values must be finite float32 numbers (|x| < 3.4e38)", field)
-    return obs
-
-
-def raw_observations(policy: OnnxPolicy, settings: Settings, body: bytes, shape_header: str | None) -> np.ndarray:
-    """Observations sent as raw little-endian float32, row-major: [B, obs_dim] float32.
-
-    ``X-Trfp-Shape: B,obs_dim``, when sent, is checked against the model and the body.
-    """
-    obs_dim = policy.card.obs_dim
-    if len(body) % 4:
-        raise InvalidInput(f"{len(body)} bytes are not a whole number of float32 values (4 bytes each)", "body")
-    values = len(body) // 4
-    if shape_header is not None:
-        try:
-            rows, cols = (int(part) for part in shape_header.split(","))
-        except ValueError:
-            raise InvalidInput(f"expected 'B,{obs_dim}' (two integers), got {shape_header!r}", "x-trfp-shape") from None
-        if cols != obs_dim:
-            message = f"model {policy.name} expects {obs_dim} numbers per observation, got {cols}"
-            raise InvalidInput(message, "x-trfp-shape")
-        if rows * cols != values:
-            raise InvalidInput(f"shape {rows},{cols} holds {rows * cols} values, the body {values}", "x-trfp-shape")
-    if values == 0:
-        raise InvalidInput("the body holds no observation", "body")
-    if values % obs_dim:
-        raise InvalidInput(
-            f"{values} float32 values are not whole observations of {obs_dim} (model {policy.name})", "body"
-        )
-    rows = values // obs_dim
+def check_batch_size(settings: Settings, rows: int, field: str) -> None:
+    """Refuse more observations than one request may carry (TRFP_MAX_BATCH)."""
     if rows > settings.max_batch:
-        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {rows}", "body")
-    obs = np.frombuffer(body, dtype="<f4").reshape(rows, obs_dim).astype(np.float32, copy=False)
-    if not np.isfinite(obs).all():
-        raise InvalidInput("observation values must be finite float32 numbers", "body")
-    return obs
+        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {rows}", field)
+
+
+def check_width(policy: OnnxPolicy, width: int, field: str) -> None:
+    """Refuse observations of another length than the model's ``obs_dim``."""
+    if width != policy.card.obs_dim:
+        message = f"model {policy.name} expects {policy.card.obs_dim} numbers per observation, got {width}"
+        raise InvalidInput(message, field)

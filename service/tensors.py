@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from model_format.runtime import OnnxPolicy
+from service.core import check_batch_size, check_width
 from service.errors import InvalidInput, OverLimit
 from service.settings import Settings
 
@@ -24,7 +25,9 @@ OUTPUT_NAMES = ("action", "q_value")
 MODEL_VERSION = "1"
 PLATFORM = "onnxruntime_onnx"
 # Little-endian numpy dtype of each datatype the input may have.
-DATATYPES = {"FP32": "<f4", "FP64": "<f8"}
+DATATYPES = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
+# The dtype typed values are read into: FP32 values stay float32, FP64 ones are cast below.
+TYPED = {"FP32": np.dtype(np.float32), "FP64": np.dtype(np.float64)}
 # Shape entries past this are refused before any product is formed (no int64 overflow).
 MAX_SHAPE_ENTRY = 1 << 20
 FP32_MAX = float(np.finfo(np.float32).max)
@@ -75,10 +78,11 @@ def tensor_observations(
     """
     if name != INPUT_NAME:
         raise InvalidInput(f"the input is named {INPUT_NAME!r}, got {name!r}", f"{FIELD}.name")
-    if datatype not in DATATYPES:
+    dtype = DATATYPES.get(datatype)
+    if dtype is None:
         raise InvalidInput(f"datatype must be FP32 or FP64, got {datatype!r}", f"{FIELD}.datatype")
     shape = list(shape)
-    if len(shape) not in (1, 2) or any(d < 0 or d > MAX_SHAPE_ENTRY for d in shape):
+    if len(shape) not in (1, 2) or min(shape) < 0 or max(shape) > MAX_SHAPE_ENTRY:
         raise InvalidInput(
             f"shape {shape} must be [B, obs_dim] or [obs_dim], each entry 0..{MAX_SHAPE_ENTRY}", f"{FIELD}.shape"
         )
@@ -87,14 +91,13 @@ def tensor_observations(
     if size > limit:
         raise OverLimit(f"shape {shape} holds {size} values; a request carries at most {limit}", f"{FIELD}.shape")
     if binary is not None:
-        itemsize = np.dtype(DATATYPES[datatype]).itemsize
-        if len(binary) != size * itemsize:
+        if len(binary) != size * dtype.itemsize:
             raise InvalidInput(
-                f"shape {shape} of {datatype} needs {size * itemsize} bytes, got {len(binary)}", binary_field
+                f"shape {shape} of {datatype} needs {size * dtype.itemsize} bytes, got {len(binary)}", binary_field
             )
-        values = np.frombuffer(binary, dtype=DATATYPES[datatype])
+        values = np.frombuffer(binary, dtype=dtype)
     elif typed is not None:
-        values = np.asarray(typed, dtype=np.float32 if datatype == "FP32" else np.float64)
+        values = np.asarray(typed, dtype=TYPED[datatype])
     elif data is not None:
         values = np.asarray(flat_numbers(data, limit), dtype=np.float64)
     else:
@@ -102,16 +105,16 @@ def tensor_observations(
     if values.size != size:
         message = f"shape {shape} holds {size} values: it does not match the data ({values.size} values)"
         raise InvalidInput(message, f"{FIELD}.shape")
-    if shape[-1] == 0 or size == 0:
+    width = shape[-1]
+    if width == 0 or size == 0:
         raise InvalidInput("the input holds no observation", f"{FIELD}.data")
-    if shape[-1] != policy.card.obs_dim:
-        message = f"model {policy.name} expects {policy.card.obs_dim} numbers per observation, got {shape[-1]}"
-        raise InvalidInput(message, f"{FIELD}.shape")
-    rows = size // shape[-1]
-    if rows > settings.max_batch:
-        raise OverLimit(f"a batch holds at most {settings.max_batch} observations, got {rows}", f"{FIELD}.shape")
-    with np.errstate(over="ignore", invalid="ignore"):  # 1e300 becomes inf in float32: refused below
-        obs = values.reshape(rows, shape[-1]).astype(np.float32, copy=False)
+    check_width(policy, width, f"{FIELD}.shape")
+    rows = size // width
+    check_batch_size(settings, rows, f"{FIELD}.shape")
+    obs = values.reshape(rows, width)
+    if obs.dtype != np.float32:  # FP64 values, or FP32 bytes on a big-endian host
+        with np.errstate(over="ignore", invalid="ignore"):  # 1e300 becomes inf in float32: refused below
+            obs = obs.astype(np.float32)
     if not np.isfinite(obs).all():
         raise InvalidInput(f"{datatype} data must be finite float32 numbers (|x| < 3.4e38)", f"{FIELD}.data")
     return obs

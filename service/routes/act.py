@@ -1,20 +1,82 @@
-"""``POST /act`` (JSON) and ``POST /act/raw`` (float32 bodies): thin adapters over the core."""
+"""``POST /act`` (JSON) and ``POST /act/raw`` (float32 bodies): thin adapters over the core.
+
+Each translates its body into observations [B, obs_dim] float32 (the JSON lists, or the raw
+bytes with the optional ``X-Trfp-Shape`` header), with the core's domain checks, and the
+actions back into its own reply.
+"""
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from pydantic import ValidationError
 
-from service.core import RAW_TYPE, observation_batch, raw_observations
-from service.errors import UnsupportedMediaType
+from model_format.runtime import OnnxPolicy
+from service.core import check_batch_size, check_width
+from service.errors import InvalidInput, UnsupportedMediaType
 from service.routes import Core
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
+from service.settings import Settings
+
+RAW_TYPE = "application/octet-stream"
 
 router = APIRouter(tags=["act"])
+
+
+def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
+    """Validated float32 observations [B, obs_dim] from ``/act``'s lists of numbers; refusals name the row."""
+    check_batch_size(settings, len(rows), field)
+    obs_dim = policy.card.obs_dim
+    for i, row in enumerate(rows):
+        if len(row) != obs_dim:
+            check_width(policy, len(row), field if single else f"{field}.{i}")
+    with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused below
+        obs = np.asarray(rows, dtype=np.float32)
+    if not np.isfinite(obs).all():
+        raise InvalidInput("observation values must be finite float32 numbers (|x| < 3.4e38)", field)
+    return obs
+
+
+def shape_header(value: str, obs_dim: int) -> tuple[int, int]:
+    """``X-Trfp-Shape: B,obs_dim`` as two integers."""
+    try:
+        rows, cols = (int(part) for part in value.split(","))
+    except ValueError:
+        raise InvalidInput(f"expected 'B,{obs_dim}' (two integers), got {value!r}", "x-trfp-shape") from None
+    return rows, cols
+
+
+def raw_observations(policy: OnnxPolicy, settings: Settings, body: bytes, shape: str | None) -> np.ndarray:
+    """``/act/raw``'s body, raw little-endian float32, row-major: [B, obs_dim] float32.
+
+    ``shape``, the ``X-Trfp-Shape: B,obs_dim`` header when sent, is checked against the
+    model and the body.
+    """
+    obs_dim = policy.card.obs_dim
+    if len(body) % 4:
+        raise InvalidInput(f"{len(body)} bytes are not a whole number of float32 values (4 bytes each)", "body")
+    values = len(body) // 4
+    if shape is not None:
+        rows, cols = shape_header(shape, obs_dim)
+        check_width(policy, cols, "x-trfp-shape")
+        if rows * cols != values:
+            raise InvalidInput(f"shape {rows},{cols} holds {rows * cols} values, the body {values}", "x-trfp-shape")
+    if values == 0:
+        raise InvalidInput("the body holds no observation", "body")
+    if values % obs_dim:
+        raise InvalidInput(
+            f"{values} float32 values are not whole observations of {obs_dim} (model {policy.name})", "body"
+        )
+    rows = values // obs_dim
+    check_batch_size(settings, rows, "body")
+    obs = np.frombuffer(body, dtype="<f4").reshape(rows, obs_dim).astype(np.float32, copy=False)
+    if not np.isfinite(obs).all():
+        raise InvalidInput("observation values must be finite float32 numbers", "body")
+    return obs
 
 
 def parse_act_request(raw: bytes) -> ActRequest:
