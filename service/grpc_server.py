@@ -20,12 +20,11 @@ import time
 from collections.abc import Awaitable, Callable
 
 import grpc
-import numpy as np
 
 from model_format.version import VERSION
 from protocol import SERVICE_NAME, method_path, oip
 from service.auth import is_public, key_matches
-from service.core import ActingCore
+from service.core import Acted, ActingCore
 from service.errors import (
     ClientGone,
     DeadlineExceeded,
@@ -80,23 +79,27 @@ def sampler_parameters(parameters) -> dict:
     map, each of the right kind and range; any other name is refused."""
     out: dict = {"steps": None, "candidates": None, "deterministic": True, "seed": None}
     for name, param in parameters.items():
-        field = f"parameters.{name}"
-        if name not in PARAMETERS:
-            raise InvalidInput(f"unknown parameter {name!r}; trfp reads {', '.join(PARAMETERS)}", field)
-        kind = param.WhichOneof("parameter_choice")
-        if PARAMETERS[name] == "bool":
-            if kind != "bool_param":
-                raise InvalidInput(f"must be a bool_param, got {kind or 'nothing'}", field)
+        kind = PARAMETERS.get(name)
+        if kind is None:
+            raise InvalidInput(f"unknown parameter {name!r}; trfp reads {', '.join(PARAMETERS)}", f"parameters.{name}")
+        given = param.WhichOneof("parameter_choice")
+        if kind == "bool":
+            if given != "bool_param":
+                raise InvalidInput(f"must be a bool_param, got {given or 'nothing'}", f"parameters.{name}")
             out[name] = param.bool_param
             continue
-        if kind not in ("int64_param", "uint64_param"):
-            raise InvalidInput(f"must be an int64_param, got {kind or 'nothing'}", field)
-        value = getattr(param, kind)
+        if given not in ("int64_param", "uint64_param"):
+            raise InvalidInput(f"must be an int64_param, got {given or 'nothing'}", f"parameters.{name}")
+        value = param.int64_param if given == "int64_param" else param.uint64_param
         low = 0 if name == "seed" else 1
         if not low <= value <= INT64_MAX:
-            raise InvalidInput(f"must be an integer from {low} to {INT64_MAX}, got {value}", field)
+            raise InvalidInput(f"must be an integer from {low} to {INT64_MAX}, got {value}", f"parameters.{name}")
         out[name] = value
     return out
+
+
+# The typed contents field of each datatype the input may have.
+TYPED_FIELDS = {"FP32": "fp32_contents", "FP64": "fp64_contents"}
 
 
 def input_observations(core: ActingCore, request) -> Callable:
@@ -110,16 +113,19 @@ def input_observations(core: ActingCore, request) -> Callable:
     raw = request.raw_input_contents
     if len(raw) > 1:
         raise InvalidInput(f"one input, so at most one raw_input_contents entry, got {len(raw)}", "raw_input_contents")
-    typed = None
-    wanted = {"FP32": "fp32_contents", "FP64": "fp64_contents"}.get(tensor.datatype)
-    if raw and tensor.HasField("contents"):
-        raise InvalidInput("give contents or raw_input_contents, not both", "inputs.0.contents")
-    if not raw and wanted is not None:  # another datatype is refused by name below
-        filled = [f.name for f, _ in tensor.contents.ListFields()]
-        if any(name != wanted for name in filled):
-            message = f"a {tensor.datatype} tensor's values go in contents.{wanted}, got {', '.join(filled)}"
-            raise InvalidInput(message, "inputs.0.contents")
-        typed = getattr(tensor.contents, wanted)
+    typed = binary = None
+    if raw:
+        if tensor.HasField("contents"):
+            raise InvalidInput("give contents or raw_input_contents, not both", "inputs.0.contents")
+        binary = raw[0]
+    else:
+        wanted = TYPED_FIELDS.get(tensor.datatype)
+        if wanted is not None:  # another datatype is refused by name below
+            filled = [f.name for f, _ in tensor.contents.ListFields()]
+            if any(name != wanted for name in filled):
+                message = f"a {tensor.datatype} tensor's values go in contents.{wanted}, got {', '.join(filled)}"
+                raise InvalidInput(message, "inputs.0.contents")
+            typed = getattr(tensor.contents, wanted)
 
     def decode(policy):
         return tensor_observations(
@@ -129,16 +135,18 @@ def input_observations(core: ActingCore, request) -> Callable:
             shape=tensor.shape,
             datatype=tensor.datatype,
             typed=typed,
-            binary=raw[0] if raw else None,
+            binary=binary,
             binary_field="raw_input_contents.0",
         )
 
     return decode
 
 
-def requested_outputs(request) -> list[str]:
+def requested_outputs(request) -> tuple[str, ...]:
     """The outputs asked for, in order (both when none are named)."""
-    names = []
+    if not request.outputs:
+        return OUTPUT_NAMES
+    names: list[str] = []
     for i, out in enumerate(request.outputs):
         if out.name not in OUTPUT_NAMES or out.name in names:
             message = f"outputs are {' and '.join(OUTPUT_NAMES)}, each once; got {out.name!r}"
@@ -146,14 +154,40 @@ def requested_outputs(request) -> list[str]:
         if out.parameters:
             raise InvalidInput("trfp's outputs take no parameters", f"outputs.{i}.parameters")
         names.append(out.name)
-    return names or list(OUTPUT_NAMES)
+    return tuple(names)
+
+
+class ReplyTemplates:
+    """ModelInferResponse bytes without ``id`` and the output contents, one per (model,
+    sampler settings, batch, outputs): a reply parsed from them costs ~1 us where building
+    its parameter map and output tensors costs ~5 us. At most ``size`` kept."""
+
+    def __init__(self, size: int = 1024):
+        self.size, self.templates = size, {}
+
+    def reply(self, done: Acted, outputs: tuple[str, ...]):
+        """A fresh reply of ``done``'s shape: name, version, parameters and output tensors set."""
+        result, batch = done.result, done.obs.shape[0]
+        key = (done.model, done.steps, done.candidates, result.nfe, batch, result.actions.shape[1], outputs)
+        template = self.templates.get(key)
+        if template is None:
+            reply = oip.ModelInferResponse(model_name=done.model, model_version=MODEL_VERSION)
+            for name, value in (("steps", done.steps), ("candidates", done.candidates), ("nfe", result.nfe)):
+                reply.parameters[name].int64_param = int(value)
+            for name in outputs:
+                shape = [batch, result.actions.shape[1]] if name == "action" else [batch]
+                reply.outputs.add(name=name, datatype="FP32", shape=shape)
+            if len(self.templates) >= self.size:
+                self.templates.clear()
+            template = self.templates[key] = reply.SerializeToString()
+        return oip.ModelInferResponse.FromString(template)
 
 
 class InferenceServicer:
     """The six RPCs of the protocol that trfp serves, over the acting core."""
 
     def __init__(self, core: ActingCore):
-        self.core = core
+        self.core, self.templates = core, ReplyTemplates()
 
     async def ServerLive(self, request, context):  # noqa: N802 - the protocol's RPC names
         """The process answers."""
@@ -187,7 +221,10 @@ class InferenceServicer:
         self._check_version(request.model_name, request.model_version, "model_version")
         params = sampler_parameters(request.parameters)
         outputs = requested_outputs(request)
-        api_key, authorization = metadata_key(context.invocation_metadata())
+        # Without a key nothing reads the metadata: no tuple of it made per call.
+        api_key = authorization = None
+        if self.core.settings.api_key is not None:
+            api_key, authorization = metadata_key(context.invocation_metadata())
 
         async def gone() -> bool:
             return context.cancelled()
@@ -201,16 +238,13 @@ class InferenceServicer:
             field="inputs.0.data",
             **params,
         )
-        result, batch = done.result, done.obs.shape[0]
-        arrays = {"action": result.actions, "q_value": result.q_values}
-        reply = oip.ModelInferResponse(model_name=done.model, model_version=MODEL_VERSION, id=request.id)
-        for key, value in (("steps", done.steps), ("candidates", done.candidates), ("nfe", result.nfe)):
-            reply.parameters[key].int64_param = int(value)
+        reply = self.templates.reply(done, outputs)
+        if request.id:
+            reply.id = request.id
+        result = done.result
         for name in outputs:
-            array = np.ascontiguousarray(arrays[name], dtype="<f4")
-            shape = [batch, array.shape[1]] if name == "action" else [batch]
-            reply.outputs.add(name=name, datatype="FP32", shape=shape)
-            reply.raw_output_contents.append(array.tobytes())
+            array = result.actions if name == "action" else result.q_values
+            reply.raw_output_contents.append(array.astype("<f4", copy=False).tobytes())
         return reply
 
     @staticmethod
