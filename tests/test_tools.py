@@ -61,34 +61,58 @@ def test_service_bench_runs_every_case_without_errors(model_dir):
 def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir):
     proc = run_module("tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20")
     assert proc.returncode == 0, proc.stderr
-    from tools.serve_bench import OVERHEAD_GOALS
+    from tools.serve_bench import BATCH_CASES, OVERHEAD_GOALS
 
+    lines = proc.stdout.splitlines()
     for label, *_ in OVERHEAD_GOALS:
-        assert label in proc.stdout, proc.stdout
+        assert sum(line.strip().startswith(f"{label}: ") for line in lines) == 1, proc.stdout
+    assert lines[1].startswith("CPU: ") and " CPUs, flags " in lines[1], lines[1]
     for line in (
-        "HTTP /act",
-        "FastAPI echo",
-        "gRPC ModelInfer",
-        "grpc.aio echo",
-        "in-process",
+        "HTTP /act ",
+        "FastAPI echo ",
+        "FastAPI echo + pause ",
+        "gRPC ModelInfer ",
+        "grpc.aio echo ",
+        "grpc.aio echo + pause ",
+        "in-process policy.act ",
+        "p50 beyond the echo and the in-process call: HTTP ",
+        "a pause of the call's p50 costs the echoes beyond itself: HTTP ",
         "ASGI apps in process",
-        "inside the service's requests",
+        "inside the service's ASGI requests",
+        "gRPC handlers in process",
+        "inside the service's gRPC requests",
     ):
-        assert line in proc.stdout
+        assert any(line in row for row in lines), (line, proc.stdout)
+    batch_rows = [row for row in lines if row.lstrip().startswith("256x4")]
+    # the served cases, then the in-process call without and with a seed
+    assert len(batch_rows) == len(BATCH_CASES) + 2, proc.stdout
+    assert sum("seed=0" in row for row in batch_rows) == 3 and all("obs/s" in row for row in batch_rows), proc.stdout
+
     proc = run_module(
         "tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20", "--json", "--pin"
     )
     assert proc.returncode == 0, proc.stderr
     assert "servers on CPU" in proc.stderr or "not pinned" in proc.stderr, proc.stderr
     figures = json.loads(proc.stdout)
-    assert figures["grpc"]["requests"] == figures["grpc_echo"]["requests"] == 20
-    assert figures["grpc_batch_ratio"] > 0 and figures["raw_batch_ratio"] > 0
-    # the in-process baseline runs in the same alternating blocks as the served batches
-    batches = figures["in_process_batch"], figures["raw_batch"], figures["grpc_batch"]
-    assert len({case["requests"] for case in batches}) == 1, batches
-    app = figures["app_path_us"]
-    assert 0 < app["echo"] and 0 < app["service_no_compute"] < app["service"] * 2, app
-    assert 0 < app["compute"] < app["service"], app  # the ONNX call is timed inside the request
+    assert figures["cpu"]["model"] and figures["cpu"]["cpus"] >= 1 and isinstance(figures["cpu"]["flags"], list)
+    single = ("http", "http_echo", "http_echo_paused", "grpc", "grpc_echo", "grpc_echo_paused", "in_process")
+    assert {figures[case]["requests"] for case in single} == {20}, figures
+    # the in-process calls run in the same alternating blocks as the served batches
+    batches = [f"{prefix}_batch" for prefix, *_ in BATCH_CASES] + ["in_process_batch", "in_process_seeded_batch"]
+    assert len({figures[case]["requests"] for case in batches}) == 1, batches
+    assert figures["pause_us"] >= 1
+    for key in ("http_overhead_us", "grpc_overhead_us", "http_pause_cost_us", "grpc_pause_cost_us"):
+        assert math.isfinite(figures[key]), key
+    for prefix, *_ in BATCH_CASES:
+        assert figures[f"{prefix}_batch_ratio"] > 0 and math.isfinite(figures[f"{prefix}_batch_overhead_us"]), prefix
+    assert figures["in_process_obs_per_s"] > 0 and figures["in_process_seeded_obs_per_s"] > 0
+    assert set(figures["goals"]) == {key for _label, key, *_ in OVERHEAD_GOALS}
+    for key, goal in figures["goals"].items():
+        assert goal["value"] == figures[key] and isinstance(goal["met"], bool), key
+    for path in ("app_path_us", "grpc_path_us"):
+        app = figures[path]
+        assert 0 < app["echo"] and 0 < app["service_no_compute"] < app["service"] * 2, (path, app)
+        assert 0 < app["compute"] < app["service"], (path, app)  # the ONNX call is timed inside the request
 
 
 def test_throughput_bench_and_update_profile_print_their_figures():

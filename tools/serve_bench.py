@@ -13,14 +13,19 @@ at concurrency 1 and 16 for ``/act`` with (K=1, N=4), (K=4, N=4), 8 observations
 the K=1 and batch cases also in the raw float32 encoding (``/act/raw``, against the same
 JSON echo), plus ONNX Runtime's own compute time for the same calls, measured in process.
 
-``--overhead`` measures the serving overhead against the compute, HTTP and gRPC: the
-service's p50 (K=1, N=4, one client) over a bare FastAPI echo and a bare ``grpc.aio``
-echo servicer of the same message, and the observations/s of a 256 x 4 batch on
-``/act/raw`` and gRPC raw contents against the same ``policy.onnx`` call made in process.
-The servers are driven in alternating blocks (``interleaved``), so the machine's drift
-moves them alike. It also calls the ASGI apps in process, without sockets: the service,
-the service with its ONNX Runtime call replaced by that call's answer, and the echo, which
-splits the service's time into the serving layer's own cost and the compute.
+``--overhead`` measures the serving overhead against the compute, HTTP and gRPC, and
+names the CPU it ran on: the service's p50 (K=1, N=4, one client) beyond a bare FastAPI
+echo and a bare ``grpc.aio`` echo servicer of the same message and beyond the same
+``OnnxPolicy.act`` call made in process (its noise drawn), in microseconds; the echoes
+also answer after holding their event loop for that call's p50 ("echo + pause"), which
+tells what a pause of the compute's length costs each transport by itself. Then seeded
+(``seed=0``) and unseeded 256 x 4 batches on ``/act/raw`` and gRPC raw contents against
+the in-process call with the same noise (seeded or not): observations/s and the p50
+beyond the call. Each group is driven in alternating blocks (``interleaved``), the
+in-process calls among them, so the machine's drift moves them alike. It also calls the
+ASGI apps and the gRPC handler in process, without sockets: the service, the service with
+its ONNX Runtime call replaced by that call's answer, and the echo, which splits the
+service's time into the serving layer's own cost and the compute.
 """
 
 from __future__ import annotations
@@ -78,10 +83,20 @@ class EchoResponse(BaseModel):
 ECHO_ACT_DIM = int(os.environ.get("TRFP_ECHO_ACT_DIM", "6"))
 
 
+def hold(pause_us: int) -> None:
+    """Keep the CPU (and the event loop) busy for ``pause_us`` microseconds, as a model call
+    made on the event loop does."""
+    end = time.perf_counter() + pause_us / 1e6
+    while time.perf_counter() < end:
+        pass
+
+
 @echo_app.post("/act", response_model=EchoResponse, response_model_exclude_none=True)
-async def echo(body: EchoRequest) -> EchoResponse:
+async def echo(body: EchoRequest, pause_us: int = 0) -> EchoResponse:
     """Echo: actions are the first act_dim observation values (async: no thread-pool hop,
-    the fastest a FastAPI endpoint answers)."""
+    the fastest a FastAPI endpoint answers); ``?pause_us=`` holds the loop that long first."""
+    if pause_us:
+        hold(pause_us)
     common = dict(
         model=body.model or "echo", steps=body.steps or 1, candidates=body.candidates or 1, deterministic=True
     )
@@ -95,12 +110,14 @@ async def echo(body: EchoRequest) -> EchoResponse:
 # ModelInferResponse of the service's shape (actions: the first act_dim observation values).
 
 
-async def _grpc_echo(port: int, act_dim: int) -> None:
-    import grpc
-
-    from protocol import SERVICE_NAME, oip
+def grpc_echo_infer(act_dim: int) -> Callable:
+    """The echo's ModelInfer: actions are the first act_dim observation values; an int64
+    parameter ``pause_us`` holds the loop that long first."""
+    from protocol import oip
 
     async def infer(request, _context):
+        if "pause_us" in request.parameters:
+            hold(request.parameters["pause_us"].int64_param)
         rows = np.frombuffer(request.raw_input_contents[0], "<f4").reshape(list(request.inputs[0].shape))
         rows = rows.reshape(-1, rows.shape[-1])
         actions = np.ascontiguousarray(rows[:, :act_dim])
@@ -111,6 +128,16 @@ async def _grpc_echo(port: int, act_dim: int) -> None:
         reply.outputs.add(name="q_value", datatype="FP32", shape=[len(rows)])
         reply.raw_output_contents.extend([actions.tobytes(), np.zeros(len(rows), "<f4").tobytes()])
         return reply
+
+    return infer
+
+
+async def _grpc_echo(port: int, act_dim: int) -> None:
+    import grpc
+
+    from protocol import SERVICE_NAME, oip
+
+    infer = grpc_echo_infer(act_dim)
 
     async def live(_request, _context):
         return oip.ServerLiveResponse(live=True)
@@ -216,15 +243,19 @@ class GrpcEcho:
         self.proc.wait(timeout=20)
 
 
-def infer_bytes(body: dict) -> bytes:
-    """The ModelInferRequest of an ``/act`` body, serialized once (raw float32 input)."""
+def infer_bytes(body: dict, pause_us: int = 0) -> bytes:
+    """The ModelInferRequest of an ``/act`` body, serialized once (raw float32 input; the
+    seed too when the body has one; ``pause_us`` for the echo)."""
     from protocol import oip
 
     rows = np.asarray(body.get("observations") or [body["observation"]], "<f4")
     request = oip.ModelInferRequest(model_name=body["model"], raw_input_contents=[rows.tobytes()])
     request.inputs.add(name="observation", datatype="FP32", shape=list(rows.shape))
-    for key in ("steps", "candidates"):
-        request.parameters[key].int64_param = body[key]
+    for key in ("steps", "candidates", "seed"):
+        if body.get(key) is not None:
+            request.parameters[key].int64_param = body[key]
+    if pause_us:
+        request.parameters["pause_us"].int64_param = pause_us
     return request.SerializeToString()
 
 
@@ -266,18 +297,21 @@ def interleaved(senders: dict[str, Callable[[], object]], requests: int, rounds:
     return {name: _summary(latencies[name], walls[name]) for name in senders}
 
 
-def http_sender(client, body: dict, raw: bool = False) -> Callable[[], object]:
-    """One ``/act`` (or ``/act/raw``) request over a keep-alive ``httpx.Client``."""
+def http_sender(client, body: dict, raw: bool = False, pause_us: int = 0) -> Callable[[], object]:
+    """One ``/act`` (or ``/act/raw``) request over a keep-alive ``httpx.Client``
+    (``pause_us``: the echo's query parameter)."""
     path, params, payload, headers = encode(body, raw)
+    if pause_us:
+        params = params | {"pause_us": pause_us}
     return lambda: client.post(path, content=payload, headers=headers, params=params).raise_for_status()
 
 
-def grpc_sender(channel, body: dict) -> Callable[[], object]:
+def grpc_sender(channel, body: dict, pause_us: int = 0) -> Callable[[], object]:
     """One ModelInfer over a channel, from pre-serialized bytes (the client's own encoding
     is the same for every server, so it is left out)."""
     from protocol import method_path
 
-    infer, payload = channel.unary_unary(method_path("ModelInfer")), infer_bytes(body)
+    infer, payload = channel.unary_unary(method_path("ModelInfer")), infer_bytes(body, pause_us)
     return lambda: infer(payload, timeout=30)
 
 
@@ -324,8 +358,9 @@ def _summary(latencies: list[float], wall: float) -> dict:
 
 
 def in_process_sender(model_dir: Path, model: str, body: dict) -> Callable[[], object]:
-    """The request's ``OnnxPolicy.act`` call made in process, with the service's default
-    thread settings (1 intra-op thread for small calls, 2 for large ones)."""
+    """The request's ``OnnxPolicy.act`` call made in process, its noise drawn as the service
+    draws it (seeded when the body has a seed), with the service's default thread settings
+    (1 intra-op thread for small calls, 2 for large ones)."""
     from model_format.runtime import OnnxPolicy
     from service.settings import Settings
 
@@ -333,7 +368,7 @@ def in_process_sender(model_dir: Path, model: str, body: dict) -> Callable[[], o
     policy = OnnxPolicy(model_dir / model, defaults["ort_threads"].default, defaults["ort_wide_threads"].default)
     rows = body.get("observations") or [body["observation"]]
     obs = np.asarray(rows, np.float32)
-    return lambda: policy.act(obs, body["steps"], body["candidates"])
+    return lambda: policy.act(obs, body["steps"], body["candidates"], seed=body.get("seed"))
 
 
 def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) -> float:
@@ -424,20 +459,140 @@ def app_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
     return asyncio.run(run())
 
 
-# The serving-overhead goals: (name, figure, bound, direction).
+def grpc_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
+    """The gRPC handlers called in process (no sockets, no ``grpc.aio``): p50 microseconds
+    per ModelInfer of the service's handler (request bytes decoded, the metrics wrapper, the
+    reply encoded), of the same with its ONNX Runtime call replaced by that call's answer,
+    and of the bare echo's handler, interleaved over 5 rounds; ``compute`` is the p50 of the
+    ONNX Runtime call inside the service's calls. The second minus the third is the gRPC
+    adapter's and the core's own cost over a bare servicer."""
+    from protocol import method_path, oip
+    from service.app import create_app, load_settings
+    from service.grpc_server import service_handler
+
+    class Details:
+        method, invocation_metadata = method_path("ModelInfer"), ()
+
+    class Context:
+        """The part of ``grpc.aio.ServicerContext`` the handlers use."""
+
+        def set_trailing_metadata(self, _metadata) -> None:
+            pass
+
+        def invocation_metadata(self) -> tuple:
+            return ()
+
+        def cancelled(self) -> bool:
+            return False
+
+        async def abort(self, code, details: str) -> None:
+            raise RuntimeError(f"in-process ModelInfer answered {code}: {details}")
+
+    payload, context = infer_bytes(body), Context()
+
+    async def p50(handler, decode, encode) -> float:
+        async def call() -> None:
+            encode(await handler(decode(payload), context))
+
+        for _ in range(max(50, requests // 10)):
+            await call()
+        times = []
+        for _ in range(requests):
+            started = time.perf_counter()
+            await call()
+            times.append(time.perf_counter() - started)
+        return float(np.percentile(times, 50) * 1e6)
+
+    async def run() -> dict:
+        settings = load_settings().model_copy(
+            update={"model_dir": model_dir, "access_log": False, "api_key": None, "grpc_port": None}
+        )
+        service = create_app(settings)
+        async with service.router.lifespan_context(service):
+            core = service.state.core
+            handler = service_handler(core).service(Details())
+            infer = handler.unary_unary, handler.request_deserializer, handler.response_serializer
+            echo = grpc_echo_infer(core.registry.models[model].card.act_dim)
+            echo_infer = echo, oip.ModelInferRequest.FromString, oip.ModelInferResponse.SerializeToString
+            policy = core.registry.models[model]
+            obs = np.asarray([body["observation"]], np.float32)
+            answer, computing = policy.act(obs, body["steps"], body["candidates"]), policy.act_with_noise
+            calls: list[float] = []
+
+            def timed(*args, **kwargs):
+                started = time.perf_counter()
+                result = computing(*args, **kwargs)
+                calls.append(time.perf_counter() - started)
+                return result
+
+            figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": [], "compute": []}
+            for _ in range(5):
+                calls.clear()
+                policy.act_with_noise = timed
+                figures["service"].append(await p50(*infer))
+                figures["compute"].append(float(np.percentile(calls, 50) * 1e6))
+                policy.act_with_noise = lambda *_args, **_kw: answer
+                figures["service_no_compute"].append(await p50(*infer))
+                policy.act_with_noise = computing
+                figures["echo"].append(await p50(*echo_infer))
+        return {name: float(np.median(values)) for name, values in figures.items()}
+
+    return asyncio.run(run())
+
+
+# CPU flags that decide how fast ONNX Runtime and the interpreter run here.
+CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
+
+
+def cpu_info() -> dict:
+    """The CPU the bench ran on: model name, logical CPUs this process may use, the flags of
+    ``CPU_FLAGS`` it has (from /proc/cpuinfo; the platform's name elsewhere)."""
+    import platform
+
+    model, flags = None, set()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = (part.strip() for part in line.partition(":"))
+            if key == "model name" and model is None:
+                model = value
+            elif key == "flags" and not flags:
+                flags = set(value.split())
+    model = model or platform.processor() or platform.machine()
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"model": model, "cpus": cpus, "flags": [f for f in CPU_FLAGS if f in flags]}
+
+
+# The serving-overhead goals: (name, figure, bound, direction, unit).
 OVERHEAD_GOALS = (
-    ("HTTP /act K=1 N=4 p50 / bare FastAPI echo p50", "http_p50_ratio", 1.25, "<="),
-    ("gRPC ModelInfer K=1 N=4 p50 / bare grpc.aio echo p50", "grpc_p50_ratio", 1.25, "<="),
-    ("gRPC ModelInfer K=1 N=4 p50 / HTTP /act p50", "grpc_vs_http_p50", 1.0, "<"),
-    ("/act/raw 256x4 K=1 obs/s / in-process policy.onnx obs/s", "raw_batch_ratio", 0.8, ">="),
-    ("gRPC raw 256x4 K=1 obs/s / in-process policy.onnx obs/s", "grpc_batch_ratio", 0.8, ">="),
+    ("HTTP /act K=1 N=4 p50 beyond the FastAPI echo and in-process call", "http_overhead_us", 100, "<=", "us"),
+    ("gRPC ModelInfer K=1 N=4 p50 beyond the grpc.aio echo and in-process call", "grpc_overhead_us", 100, "<=", "us"),
+    ("/act/raw seeded 256x4 K=1 obs/s / in-process seeded call", "raw_seeded_batch_ratio", 0.8, ">=", "x"),
+    ("gRPC raw seeded 256x4 K=1 obs/s / in-process seeded call", "grpc_seeded_batch_ratio", 0.8, ">=", "x"),
+    ("/act/raw 256x4 K=1 obs/s / in-process call", "raw_batch_ratio", 0.8, ">=", "x"),
+    ("gRPC raw 256x4 K=1 obs/s / in-process call", "grpc_batch_ratio", 0.8, ">=", "x"),
 )
+# The batch cases: (figure prefix, label, seeded).
+BATCH_CASES = (("raw", "/act/raw", False), ("raw_seeded", "/act/raw", True), ("grpc", "gRPC raw", False),
+               ("grpc_seeded", "gRPC raw", True))  # fmt: skip
+
+
+def p50_us(call: Callable[[], object], repeats: int) -> float:
+    """The p50 of ``repeats`` calls, in microseconds (after 10 unmeasured)."""
+    for _ in range(10):
+        call()
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - started)
+    return float(np.percentile(times, 50) * 1e6)
 
 
 def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, str]) -> dict:
     """The serving overhead against the compute, all from this one run: the service's p50
-    over a bare echo on each transport (K=1 N=4, one client), and its observations/s on a
-    256 x 4 batch against the same ``policy.onnx`` call made in process."""
+    beyond a bare echo and the in-process call on each transport (K=1 N=4, one client), and
+    its observations/s on seeded and unseeded 256 x 4 batches against the same
+    ``OnnxPolicy.act`` call made in process, noise included."""
     import grpc
     import httpx
 
@@ -446,7 +601,11 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
     one["candidates"] = 4
     batch = one | {"observations": rng.standard_normal((256, card.obs_dim)).round(4).tolist()}
     del batch["observation"]
-    out: dict = {"model": model, "requests": requests}
+    seeded = batch | {"seed": 0}
+    in_process = in_process_sender(model_dir, model, one)
+    # The echoes' pause: the in-process call's p50, measured before the servers start.
+    pause_us = max(1, round(p50_us(in_process, 200)))
+    out: dict = {"model": model, "requests": requests, "cpu": cpu_info(), "pause_us": pause_us}
     with contextlib.ExitStack() as stack:
         service = stack.enter_context(Server("service.app:app", env, grpc=True))
         echo = stack.enter_context(Server("tools.serve_bench:echo_app", env))
@@ -458,55 +617,100 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
         senders = {
             "http": http_sender(to_service, one),
             "http_echo": http_sender(to_echo, one),
+            "http_echo_paused": http_sender(to_echo, one, pause_us=pause_us),
             "grpc": grpc_sender(channel, one),
             "grpc_echo": grpc_sender(echo_channel, one),
+            "grpc_echo_paused": grpc_sender(echo_channel, one, pause_us=pause_us),
+            "in_process": in_process,
         }
         out.update(interleaved(senders, requests))
-        # The in-process call goes in the same alternating blocks as the served ones: measured
+        # The in-process calls go in the same alternating blocks as the served ones: measured
         # after them, the VM's drift moved the batch ratios by 0.1 from run to run.
         batched = {
             "raw_batch": http_sender(to_service, batch, raw=True),
+            "raw_seeded_batch": http_sender(to_service, seeded, raw=True),
             "grpc_batch": grpc_sender(channel, batch),
+            "grpc_seeded_batch": grpc_sender(channel, seeded),
             "in_process_batch": in_process_sender(model_dir, model, batch),
+            "in_process_seeded_batch": in_process_sender(model_dir, model, seeded),
         }
         out.update(interleaved(batched, max(40, requests // 5), rounds=10))
-    out["in_process_ms"] = 1e3 / out["in_process_batch"]["requests_per_s"]
-    out["in_process_k1_ms"] = ort_compute_ms(model_dir, model, one, repeats=requests)
     out["app_path_us"] = app_path_us(model_dir, model, one, requests)
-    in_process_obs_s = 256 / (out["in_process_ms"] / 1e3)
-    out["http_p50_ratio"] = out["http"]["p50_ms"] / out["http_echo"]["p50_ms"]
-    out["grpc_p50_ratio"] = out["grpc"]["p50_ms"] / out["grpc_echo"]["p50_ms"]
+    out["grpc_path_us"] = grpc_path_us(model_dir, model, one, requests)
+    compute_ms = out["in_process"]["p50_ms"]
+    for transport in ("http", "grpc"):
+        echo_ms = out[f"{transport}_echo"]["p50_ms"]
+        out[f"{transport}_overhead_us"] = (out[transport]["p50_ms"] - echo_ms - compute_ms) * 1e3
+        out[f"{transport}_pause_cost_us"] = (out[f"{transport}_echo_paused"]["p50_ms"] - echo_ms) * 1e3 - pause_us
+        out[f"{transport}_p50_ratio"] = out[transport]["p50_ms"] / echo_ms
     out["grpc_vs_http_p50"] = out["grpc"]["p50_ms"] / out["http"]["p50_ms"]
-    out["raw_batch_ratio"] = out["raw_batch"]["requests_per_s"] * 256 / in_process_obs_s
-    out["grpc_batch_ratio"] = out["grpc_batch"]["requests_per_s"] * 256 / in_process_obs_s
-    out["in_process_obs_per_s"] = in_process_obs_s
+    for seed in ("", "seeded_"):
+        in_process_case = out[f"in_process_{seed}batch"]
+        out[f"in_process_{seed}obs_per_s"] = in_process_case["requests_per_s"] * 256
+        for transport in ("raw", "grpc"):
+            case = out[f"{transport}_{seed}batch"]
+            out[f"{transport}_{seed}batch_ratio"] = case["requests_per_s"] / in_process_case["requests_per_s"]
+            out[f"{transport}_{seed}batch_overhead_us"] = (case["p50_ms"] - in_process_case["p50_ms"]) * 1e3
+    out["goals"] = {key: {"value": out[key], "bound": bound, "met": goal_met(out[key], bound, direction)}
+                    for _label, key, bound, direction, _unit in OVERHEAD_GOALS}  # fmt: skip
     return out
+
+
+def goal_met(value: float, bound: float, direction: str) -> bool:
+    """Whether ``value`` is on the right side of ``bound``."""
+    return value <= bound if direction == "<=" else value >= bound
 
 
 def print_overhead(out: dict) -> None:
     """The overhead figures and each goal, met or not."""
+    cpu = out["cpu"]
     print(f"serving overhead, model {out['model']}, one client, {out['requests']} requests per case")
-    for key, label in (("http", "HTTP /act"), ("http_echo", "FastAPI echo"), ("grpc", "gRPC ModelInfer"),
-                       ("grpc_echo", "grpc.aio echo")):  # fmt: skip
-        print(f"  K=1 N=4  {label:18} p50 {out[key]['p50_ms']:.3f} ms  p99 {out[key]['p99_ms']:.3f} ms")
-    print(f"  K=1 N=4  in-process policy.onnx {out['in_process_k1_ms']:.3f} ms per call")
-    app = out["app_path_us"]
+    flags = " ".join(cpu["flags"]) or "none of " + " ".join(CPU_FLAGS)
+    print(f"CPU: {cpu['model']}, {cpu['cpus']} CPUs, flags {flags}")
+    pause = f"+ pause {out['pause_us']} us"
+    cases = (("http", "HTTP /act"), ("http_echo", "FastAPI echo"), ("http_echo_paused", f"FastAPI echo {pause}"),
+             ("grpc", "gRPC ModelInfer"), ("grpc_echo", "grpc.aio echo"),
+             ("grpc_echo_paused", f"grpc.aio echo {pause}"), ("in_process", "in-process policy.act"))  # fmt: skip
+    for key, label in cases:
+        print(f"  K=1 N=4  {label:28} p50 {out[key]['p50_ms']:.3f} ms  p99 {out[key]['p99_ms']:.3f} ms")
     print(
-        f"  K=1 N=4  ASGI apps in process (p50): service {app['service']:.0f} us, service with its ONNX call "
-        f"replaced by the answer {app['service_no_compute']:.0f} us, echo {app['echo']:.0f} us "
-        f"(serving layer over the echo: {app['service_no_compute'] - app['echo']:.0f} us)"
+        f"  K=1 N=4  p50 beyond the echo and the in-process call: HTTP {out['http_overhead_us']:.0f} us, "
+        f"gRPC {out['grpc_overhead_us']:.0f} us"
     )
     print(
-        f"  K=1 N=4  inside the service's requests: ONNX call {app['compute']:.0f} us, the rest "
-        f"{app['service'] - app['compute']:.0f} us (alone: {app['service_no_compute']:.0f} us)"
+        f"  K=1 N=4  a pause of the call's p50 costs the echoes beyond itself: "
+        f"HTTP {out['http_pause_cost_us']:.0f} us, gRPC {out['grpc_pause_cost_us']:.0f} us"
     )
-    for key, label in (("raw_batch", "/act/raw"), ("grpc_batch", "gRPC raw")):
-        print(f"  256x4    {label:18} {out[key]['requests_per_s'] * 256:9.0f} obs/s  p50 {out[key]['p50_ms']:.2f} ms")
-    print(f"  256x4    {'in-process':18} {out['in_process_obs_per_s']:9.0f} obs/s  ({out['in_process_ms']:.2f} ms)")
-    for label, key, bound, direction in OVERHEAD_GOALS:
-        value = out[key]
-        met = value <= bound if direction == "<=" else value < bound if direction == "<" else value >= bound
-        print(f"  {label}: {value:.2f}x (goal {direction} {bound}x) {'met' if met else 'NOT met'}")
+    print(
+        f"  K=1 N=4  p50 / echo p50: HTTP {out['http_p50_ratio']:.2f}x, gRPC {out['grpc_p50_ratio']:.2f}x; "
+        f"gRPC / HTTP {out['grpc_vs_http_p50']:.2f}x"
+    )
+    for key, label in (("app_path_us", "ASGI apps"), ("grpc_path_us", "gRPC handlers")):
+        app = out[key]
+        print(
+            f"  K=1 N=4  {label} in process (p50): service {app['service']:.0f} us, service with its ONNX call "
+            f"replaced by the answer {app['service_no_compute']:.0f} us, echo {app['echo']:.0f} us "
+            f"(serving layer over the echo: {app['service_no_compute'] - app['echo']:.0f} us)"
+        )
+        print(
+            f"  K=1 N=4  inside the service's {label.split()[0]} requests: ONNX call {app['compute']:.0f} us, the rest "
+            f"{app['service'] - app['compute']:.0f} us (alone: {app['service_no_compute']:.0f} us)"
+        )
+    for prefix, label, seeded in BATCH_CASES:
+        case = out[f"{prefix}_batch"]
+        print(
+            f"  256x4    {label:10} {'seed=0' if seeded else 'no seed':8} {case['requests_per_s'] * 256:9.0f} obs/s  "
+            f"p50 {case['p50_ms']:.2f} ms, {out[f'{prefix}_batch_overhead_us']:.0f} us beyond the in-process call"
+        )
+    for seed, label in (("", "no seed"), ("seeded_", "seed=0")):
+        case = out[f"in_process_{seed}batch"]
+        print(f"  256x4    {'in-process':10} {label:8} {out[f'in_process_{seed}obs_per_s']:9.0f} obs/s  "
+              f"p50 {case['p50_ms']:.2f} ms (policy.act, noise included)")  # fmt: skip
+    for label, key, bound, direction, unit in OVERHEAD_GOALS:
+        value, met = out[key], out["goals"][key]["met"]
+        figure = f"{value:.0f} us" if unit == "us" else f"{value:.2f}x"
+        figure += f" (goal {direction} {bound}{' us' if unit == 'us' else 'x'})"
+        print(f"  {label}: {figure} {'met' if met else 'NOT met'}")
 
 
 def main(argv: list[str] | None = None) -> int:
