@@ -4,9 +4,9 @@ Loads every model folder under ``TRFP_MODEL_DIR`` (default: the shipped ``models
 with ONNX Runtime and answers ``POST /act``, ``/act/raw`` and the Open Inference
 Protocol, over HTTP and (with ``TRFP_GRPC_PORT``) gRPC. It never imports torch.
 Layout: ``core`` (the transport-neutral acting core), ``errors`` (domain errors and
-their HTTP codes), ``routes/`` (one module per HTTP concern), ``grpc_server`` (the gRPC
-adapter), ``tensors`` (the OIP input tensor), ``middleware``, ``batching``,
-``registry``, ``settings``."""
+their HTTP codes), ``routes/`` (one module per HTTP concern; ``routes.act`` reads the
+``/act`` and ``/act/raw`` bodies), ``grpc_server`` (the gRPC adapter), ``tensors`` (the
+OIP input tensor), ``middleware``, ``batching``, ``registry``, ``settings``."""
 
 from __future__ import annotations
 
