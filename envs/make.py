@@ -5,9 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-
-class UsageError(Exception):
-    """A mistake in what the user asked for; a CLI prints it on one line and exits with code 2."""
+from envs import multigoal  # noqa: F401  (registers MultiGoal-v0)
+from envs.errors import UsageError
 
 
 def make_env(env_id: str, seed: int | None = None, render_mode: str | None = None) -> gym.Env:
@@ -16,8 +15,6 @@ def make_env(env_id: str, seed: int | None = None, render_mode: str | None = Non
     TRFP needs a flat Box observation and a Box action space with finite bounds (the
     tanh squash maps onto them). ``seed`` seeds the action space (random exploration).
     """
-    import envs  # noqa: F401  (registers MultiGoal-v0)
-
     kwargs = {} if render_mode is None else {"render_mode": render_mode}
     try:
         env = gym.make(env_id, **kwargs)

@@ -48,3 +48,7 @@ class MultiGoalEnv(gym.Env):
             reward += GOAL_REWARD
         info = {"goal": nearest if reached else -1}
         return self._position.astype(np.float32), reward, reached, False, info
+
+
+if "MultiGoal-v0" not in gym.registry:  # on import, so that gym.make finds it
+    gym.register(id="MultiGoal-v0", entry_point="envs.multigoal:MultiGoalEnv", max_episode_steps=MAX_EPISODE_STEPS)

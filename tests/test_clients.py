@@ -127,7 +127,7 @@ def test_eval_cli_errors_are_one_line_and_exit_2(server, model_dir):
 
 
 def test_remote_policy_predict_and_batch(server):
-    import envs  # noqa: F401
+    import envs.multigoal  # noqa: F401  (registers MultiGoal-v0)
 
     env = gym.make("MultiGoal-v0")
     with RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3, env=env) as policy:

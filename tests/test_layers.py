@@ -79,3 +79,17 @@ def test_evaluation_plotting_sweeps_and_run_folders_import_no_torch():
     )
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_usage_errors_and_the_commands_that_only_raise_them_import_no_gymnasium():
+    # export and sweep raise envs.UsageError; the envs package makes gymnasium a first-use import.
+    script = (
+        "import sys; sys.modules['gymnasium'] = None\n"
+        "import training.export, training.sweep\n"
+        "from envs import UsageError, summarize\n"
+        "from envs.errors import UsageError as same\n"
+        "assert UsageError is same and issubclass(UsageError, Exception)\n"
+        "print('ok')"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "ok", proc.stderr

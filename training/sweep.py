@@ -171,7 +171,7 @@ def check_envs(path: Path, tasks: list[str]) -> None:
     """Refuse an unknown env id before anything starts."""
     import gymnasium as gym
 
-    import envs  # noqa: F401  (registers MultiGoal-v0)
+    import envs.multigoal  # noqa: F401  (registers MultiGoal-v0)
 
     for task in tasks:
         try:
