@@ -32,8 +32,9 @@ from training.run.config import TrainConfig
 SMALL_ROWS = 64
 
 
-class Compute(NamedTuple):
-    """The networks an update runs: the fp32 modules, or their bf16 working copies."""
+class UpdateNetworks(NamedTuple):
+    """One set of the agent's networks: the fp32 masters (``TRFPAgent.modules``), or the
+    bf16 working copies of them that an update runs on (``TRFPAgent.compute``)."""
 
     fields: VelocityFields
     critic: TwinCritic | Bf16Copy
@@ -114,12 +115,12 @@ class TRFPAgent:
         # working copies of them (training.algo.precision); acting, evaluation, diagnostics and
         # export use the fp32 modules (``self.modules``). The trainer resolves ``auto``
         # before it builds the agent; an agent built directly with ``auto`` computes in fp32.
-        self.modules = Compute(self.fields, self.critic, self.critic_target)
+        self.modules = UpdateNetworks(self.fields, self.critic, self.critic_target)
         self.compute = self.modules
         if config.precision == "bf16":
             ode = Bf16Copy(self.fields.ode)
             sde = ode if not self.fields.separate else Bf16Copy(self.fields.sde)
-            self.compute = Compute(VelocityFields(ode, sde), Bf16Copy(self.critic), Bf16Copy(self.critic_target))
+            self.compute = UpdateNetworks(VelocityFields(ode, sde), Bf16Copy(self.critic), Bf16Copy(self.critic_target))
 
         self.sampler = build_sampler(config)
         train_plan = transport_plan(config.flow_steps, self.sampler, stochastic=True)
@@ -270,7 +271,7 @@ class TRFPAgent:
         return total, log_prob, metrics
 
     def actor_loss_terms(
-        self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor, compute: Compute | None = None
+        self, obs: torch.Tensor, u0: torch.Tensor, u_cut: torch.Tensor, compute: UpdateNetworks | None = None
     ) -> tuple[tuple[torch.Tensor, dict], tuple[torch.Tensor, dict] | None, torch.Tensor]:
         """L_trunc (Eq. trunc_obj) and L_fm (Eq. lfm, None when straightening is off), unweighted,
         each as ``(loss, metrics)``; also the surrogate log-likelihood of the sampled actions.
