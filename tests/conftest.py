@@ -57,6 +57,16 @@ def tiny_run(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def separate_run(tmp_path_factory) -> tuple[Path, Path]:
+    """A finished tiny run with a separate prefix network, and its exported model folder."""
+    out = tmp_path_factory.mktemp("runs") / "separate"
+    run_module("training.train", *TINY, "--seed", "0", "--prefix-network", "separate", "--out", str(out), check=True)
+    model = tmp_path_factory.mktemp("models") / "MultiGoal-v0"
+    run_module("training.export", str(out), "--out", str(model), check=True)
+    return out, model
+
+
+@pytest.fixture(scope="session")
 def tiny_model(tiny_run, tmp_path_factory) -> Path:
     """The tiny run exported by the real export command, in a models dir of its own."""
     models = tmp_path_factory.mktemp("models")

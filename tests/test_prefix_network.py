@@ -161,15 +161,6 @@ def test_diagnostics_of_both_kinds():
     assert "diag/rl_fm_grad_ratio" not in separate and math.isfinite(separate["diag/mc_log_prob"])
 
 
-@pytest.fixture(scope="module")
-def separate_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "separate"
-    run_module("training.train", *TINY, "--seed", "0", "--prefix-network", "separate", "--out", str(out), check=True)
-    model = tmp_path_factory.mktemp("models") / "MultiGoal-v0"
-    run_module("training.export", str(out), "--out", str(model), check=True)
-    return out, model
-
-
 def test_separate_run_logs_diagnostics_and_exports_a_prefix_graph(separate_run):
     run, model = separate_run
     rows = read_metrics(run)
@@ -179,24 +170,6 @@ def test_separate_run_logs_diagnostics_and_exports_a_prefix_graph(separate_run):
     assert "ode_actor" in load_checkpoint(run)[0].agent
     card = read_card(model)
     assert card.sampler.prefix_network == "separate" and "prefix_actor.onnx" in card.files
-
-
-def test_residual_profile_gives_each_field_at_the_prefix_times(separate_run, tiny_run):
-    run, _ = separate_run
-    proc = run_module("tools.residual_profile", str(tiny_run), str(run), "--states", "64", check=True)
-    rows = [[c.strip() for c in line.strip("|").split("|")] for line in proc.stdout.splitlines()[2:]]
-    sampler = read_card(separate_run[1]).sampler
-    times = [f"{t:.3f}" for t in sorted({s.t0 for s in transport_plan(sampler.steps, sampler, False) if s.prefix})]
-    times.append(f"{sampler.prefix_end:.3f}")
-    for name, kind in ((tiny_run.name, "shared"), (run.name, "separate")):
-        mine = [r for r in rows if r[0] == name and r[1] == kind]
-        assert [r[2] for r in mine[:-1]] == times and "u_cut" in mine[-1][2] and float(mine[-1][3]) >= 0
-        ode, sde = (np.array([float(r[i]) for r in mine[:-1]]) for i in (3, 4))
-        assert np.isfinite(ode).all() and np.isfinite(sde).all()
-        # One network is both fields when shared; two networks give two columns.
-        assert (ode == sde).all() if kind == "shared" else (ode != sde).all(), (kind, ode, sde)
-    bad = run_module("tools.residual_profile", str(REPO / "models" / "MultiGoal-v0"))
-    assert bad.returncode == 2 and "is not a run folder" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_log_density_samples_average_to_the_logged_diagnostics():

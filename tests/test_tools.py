@@ -7,8 +7,10 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
+from model_format import read_card, transport_plan
 from tests.conftest import REPO, run_module
 from training.run.checkpoint import load_checkpoint
 
@@ -215,3 +217,21 @@ def test_log_density_spread_repeats_the_logged_draw(tiny_run):
     ):
         bad = run_module("tools.log_density_spread", *args)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_residual_profile_gives_each_field_at_the_prefix_times(separate_run, tiny_run):
+    run, _ = separate_run
+    proc = run_module("tools.residual_profile", str(tiny_run), str(run), "--states", "64", check=True)
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in proc.stdout.splitlines()[2:]]
+    sampler = read_card(separate_run[1]).sampler
+    times = [f"{t:.3f}" for t in sorted({s.t0 for s in transport_plan(sampler.steps, sampler, False) if s.prefix})]
+    times.append(f"{sampler.prefix_end:.3f}")
+    for name, kind in ((tiny_run.name, "shared"), (run.name, "separate")):
+        mine = [r for r in rows if r[0] == name and r[1] == kind]
+        assert [r[2] for r in mine[:-1]] == times and "u_cut" in mine[-1][2] and float(mine[-1][3]) >= 0
+        ode, sde = (np.array([float(r[i]) for r in mine[:-1]]) for i in (3, 4))
+        assert np.isfinite(ode).all() and np.isfinite(sde).all()
+        # One network is both fields when shared; two networks give two columns.
+        assert (ode == sde).all() if kind == "shared" else (ode != sde).all(), (kind, ode, sde)
+    bad = run_module("tools.residual_profile", str(REPO / "models" / "MultiGoal-v0"))
+    assert bad.returncode == 2 and "is not a run folder" in bad.stderr and "Traceback" not in bad.stderr
