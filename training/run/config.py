@@ -142,18 +142,23 @@ class TrainConfig:
         return cls(**data)
 
 
-# Fields that may change when a run is resumed; any other difference is refused.
+# Fields that may change when a run is resumed; any other difference is refused. The one
+# rule for both trainers: training.train and the SAC baseline (training.baselines).
 RESUMABLE_FIELDS = frozenset({"steps", "device", "threads", "precision"})
+
+
+def fixed_field_changes(saved: dict, asked: dict) -> list[str]:
+    """The ``TrainConfig`` fields, in ``saved``'s order, that both configs (``config.json``
+    dicts, other keys ignored) hold with different values although a resume may not change
+    them (not in ``RESUMABLE_FIELDS``)."""
+    fixed = {f.name for f in dataclasses.fields(TrainConfig)} - RESUMABLE_FIELDS
+    return [k for k in saved if k in fixed and k in asked and saved[k] != asked[k]]
 
 
 def config_differences(saved: TrainConfig, asked: TrainConfig) -> list[str]:
     """Names and values of fields that differ and may not differ on resume."""
     a, b = saved.to_dict(), asked.to_dict()
-    return [
-        f"--{k.replace('_', '-')} (run has {a[k]!r}, asked {b[k]!r})"
-        for k in a
-        if k not in RESUMABLE_FIELDS and a[k] != b[k]
-    ]
+    return [f"--{k.replace('_', '-')} (run has {a[k]!r}, asked {b[k]!r})" for k in fixed_field_changes(a, b)]
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
