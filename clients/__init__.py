@@ -1,1 +1,2 @@
-"""Clients of the trfp policy service: ``RemotePolicy`` and Gymnasium helpers (no torch)."""
+"""Clients of the trfp policy service (no torch): ``HttpPolicy`` and ``GrpcPolicy``, both a
+``RemotePolicy``, and Gymnasium helpers."""

@@ -21,7 +21,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 
 import numpy as np
 
-from clients.remote import RemotePolicy, RemotePolicyError
+from clients.remote import TRANSPORTS, RemotePolicyError, remote_policy
 from envs import UsageError, summarize
 
 
@@ -58,19 +58,20 @@ def evaluate_served_policy(args: argparse.Namespace) -> dict:
     from clients.rollout import run_episodes, run_vector_episodes
 
     env = make_eval_env(args.env, args.num_envs, args.record_video)
+    encoding = {"encoding": args.encoding} if args.transport == "http" else {}  # gRPC's tensors are raw
     try:
-        with RemotePolicy(
+        with remote_policy(
             args.url,
+            args.transport,
             model=args.model or args.env,
             steps=args.steps,
             candidates=args.candidates,
             deterministic=not args.stochastic,
             api_key=args.api_key,
             env=env,
-            encoding=args.encoding,
-            transport=args.transport,
             retries=args.retries,
             backoff_s=args.retry_backoff,
+            **encoding,
         ) as policy:
             with tqdm(total=args.episodes, desc=f"{policy.model} @ {args.url}", unit="ep", file=sys.stderr) as bar:
 
@@ -150,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(default TRFP_GRPC_TARGET or 127.0.0.1:8001)",
     )
     p.add_argument(
-        "--transport", choices=("http", "grpc"), default="http", help="grpc: Open Inference Protocol ModelInfer calls"
+        "--transport", choices=tuple(TRANSPORTS), default="http", help="grpc: Open Inference Protocol ModelInfer calls"
     )
     p.add_argument("--model", default=None, help="model name (default: the env id)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to run")

@@ -1,6 +1,6 @@
 """The Open Inference Protocol v2 over gRPC, as a client: one channel, raw float32 tensors.
 
-``RemotePolicy(transport="grpc")`` uses it; it needs only grpcio, protobuf and numpy::
+``GrpcPolicy`` uses it; it needs only grpcio, protobuf and numpy::
 
     with OipGrpcClient("127.0.0.1:8001") as client:
         meta = client.metadata("Walker2d-v5")

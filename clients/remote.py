@@ -1,17 +1,21 @@
-"""``RemotePolicy``: a served TRFP policy behind one keep-alive HTTP connection.
+"""A served TRFP policy behind one kept-alive connection: one class per transport.
 
-Needs only httpx and numpy (and grpcio for gRPC)::
+``HttpPolicy`` (``/act`` in JSON or raw float32) and ``GrpcPolicy`` (Open Inference
+Protocol ``ModelInfer``) share ``RemotePolicy``'s interface; ``remote_policy`` picks one
+by name (``clients/eval.py --transport``). Needs only httpx and numpy (and grpcio for
+gRPC)::
 
-    with RemotePolicy("http://127.0.0.1:8000", model="Walker2d-v5", env=env) as policy:
+    with HttpPolicy("http://127.0.0.1:8000", model="Walker2d-v5", env=env) as policy:
         action = policy.predict(obs)
-    with RemotePolicy("127.0.0.1:8001", transport="grpc", model="Walker2d-v5") as policy:
+    with GrpcPolicy("127.0.0.1:8001", model="Walker2d-v5") as policy:
         action = policy.predict(obs)
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, Self
 
 import httpx
 import numpy as np
@@ -44,16 +48,14 @@ def retryable_http(exc: Exception) -> str | None:
     return type(exc).__name__ if isinstance(exc, RETRY_ERRORS) else None
 
 
-class RemotePolicy:
-    """Actions from a trfp policy service; one HTTP connection, reused for every call.
+class RemotePolicy(ABC):
+    """Actions from a trfp policy service, whatever the transport; one connection (HTTP) or
+    channel (gRPC), reused for every call.
 
     ``model=None`` uses the service's default model. ``steps``/``candidates``
     ``None`` use the service's defaults. When ``env`` (a Gymnasium env or vector env)
     is given, its observation and action sizes are checked against the model card.
-    Client-side latencies of each call are kept in ``latencies_s``. ``encoding="raw"``
-    sends and receives little-endian float32 (``POST /act/raw``) instead of JSON.
-    ``transport="grpc"``: ``url`` is the gRPC ``host:port`` (``TRFP_GRPC_PORT``) and each
-    call is an Open Inference Protocol ``ModelInfer`` with raw float32 tensors.
+    Client-side latencies of each call are kept in ``latencies_s``.
 
     A call that gets no answer (connection refused or reset, a timeout, HTTP 502/503, gRPC
     UNAVAILABLE: a replica died, restarted or is draining) is sent again up to ``retries``
@@ -62,72 +64,51 @@ class RemotePolicy:
     ``retries_made`` counts the retries by the failure that caused them.
     """
 
+    transport: ClassVar[str]  # the name remote_policy and --transport know it by
+
     def __init__(
         self,
-        url: str = "http://127.0.0.1:8000",
-        model: str | None = None,
-        steps: int | None = None,
-        candidates: int | None = None,
-        deterministic: bool = True,
-        api_key: str | None = None,
-        env: Any = None,
-        timeout_s: float = 10.0,
-        encoding: str = "json",
-        transport: str = "http",
-        retries: int = 3,
-        backoff_s: float = 0.1,
-        max_backoff_s: float = 1.0,
+        url: str,
+        model: str | None,
+        steps: int | None,
+        candidates: int | None,
+        deterministic: bool,
+        env: Any,
+        retries: int,
+        backoff_s: float,
+        max_backoff_s: float,
     ):
-        if encoding not in ("json", "raw"):
-            raise RemotePolicyError(f"encoding must be 'json' or 'raw', got {encoding!r}")
-        if transport not in ("http", "grpc"):
-            raise RemotePolicyError(f"transport must be 'http' or 'grpc', got {transport!r}")
-        self.encoding, self.transport = encoding, transport
         self.url = url.rstrip("/")
         self.steps, self.candidates, self.deterministic = steps, candidates, deterministic
         self.latencies_s: list[float] = []
         self.nfe: int | None = None  # as the service reported for the last call
         self.served: dict = {}  # steps, candidates and deterministic the service last used
-        self._grpc = self._http = None
         try:
             self.retry = Retry(retries, backoff_s, max_backoff_s)
         except ValueError as exc:
             raise RemotePolicyError(str(exc)) from None
         self.retries_made = self.retry.made
-        if transport == "grpc":
-            self._connect_grpc(model, api_key, timeout_s)
-        else:
-            headers = {"x-api-key": api_key} if api_key else {}
-            self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout_s)
-            self._connect_http(model)
+        self.card, self.model = self._connect(model)
         self.obs_dim, self.act_dim = int(self.card["obs_dim"]), int(self.card["act_dim"])
         if env is not None:
             self.check_env(env)
 
-    def _connect_grpc(self, model: str | None, api_key: str | None, timeout_s: float) -> None:
-        from clients.grpc_client import OipGrpcClient, OipGrpcError
+    @abstractmethod
+    def _connect(self, model: str | None) -> tuple[dict, str]:
+        """Open the connection; the model's card (or metadata) and name (``model``, or the
+        service's default). Closes what it opened before it raises."""
 
-        if "://" in self.url and not self.url.startswith("grpc://"):
-            raise RemotePolicyError(f"a gRPC target is host:port (TRFP_GRPC_PORT), got the URL {self.url}")
-        self._grpc = OipGrpcClient(self.url, api_key=api_key, timeout_s=timeout_s, retry=self.retry)
-        try:
-            self.card = self._grpc.metadata(model)
-        except OipGrpcError as exc:
-            self._grpc.close()
-            raise RemotePolicyError(str(exc)) from None
-        self.model = self.card["name"]
+    @abstractmethod
+    def predict_batch(self, obs_batch: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """Actions for a batch [B, obs_dim] in one request."""
 
-    def _connect_http(self, model: str | None) -> None:
-        try:
-            if model is None:
-                model = self._get("/models")["default"]
-                if model is None:
-                    raise RemotePolicyError(f"the service at {self.url} has no model loaded")
-            self.card: dict = self._get(f"/models/{model}")
-        except BaseException:
-            self._http.close()
-            raise
-        self.model = model
+    @abstractmethod
+    def close(self) -> None:
+        """Close the connection."""
+
+    def predict(self, obs: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """The action for one observation."""
+        return self.predict_batch(np.asarray(obs, np.float32).reshape(1, -1), seed)[0]
 
     def check_env(self, env: Any) -> None:
         """Raise ``RemotePolicyError`` unless ``env``'s sizes match the model's."""
@@ -140,33 +121,131 @@ class RemotePolicy:
                 f"values and gives {self.act_dim} actions, but the env has {env_obs} and {env_act}"
             )
 
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+
+class GrpcPolicy(RemotePolicy):
+    """``RemotePolicy`` over gRPC: ``url`` is the service's ``host:port`` (``TRFP_GRPC_PORT``)
+    and each call is an Open Inference Protocol ``ModelInfer`` with raw float32 tensors
+    (``clients.grpc_client``); ``api_key`` goes in the ``x-api-key`` metadata."""
+
+    transport = "grpc"
+
+    def __init__(
+        self,
+        url: str = "127.0.0.1:8001",
+        model: str | None = None,
+        steps: int | None = None,
+        candidates: int | None = None,
+        deterministic: bool = True,
+        api_key: str | None = None,
+        env: Any = None,
+        timeout_s: float = 10.0,
+        retries: int = 3,
+        backoff_s: float = 0.1,
+        max_backoff_s: float = 1.0,
+    ):
+        self._api_key, self._timeout_s = api_key, timeout_s
+        super().__init__(url, model, steps, candidates, deterministic, env, retries, backoff_s, max_backoff_s)
+
+    def _connect(self, model: str | None) -> tuple[dict, str]:
+        from clients.grpc_client import OipGrpcClient, OipGrpcError
+
+        if "://" in self.url and not self.url.startswith("grpc://"):
+            raise RemotePolicyError(f"a gRPC target is host:port (TRFP_GRPC_PORT), got the URL {self.url}")
+        self._grpc = OipGrpcClient(self.url, api_key=self._api_key, timeout_s=self._timeout_s, retry=self.retry)
+        try:
+            card = self._grpc.metadata(model)
+        except OipGrpcError as exc:
+            self._grpc.close()
+            raise RemotePolicyError(str(exc)) from None
+        return card, card["name"]
+
+    def predict_batch(self, obs_batch: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """Actions for a batch [B, obs_dim] in one ``ModelInfer``."""
+        from clients.grpc_client import OipGrpcError
+
+        obs = np.asarray(obs_batch, np.float32).reshape(len(obs_batch), -1)
+        started = time.perf_counter()
+        try:
+            actions, _, served = self._grpc.infer(
+                self.model, obs, self.steps, self.candidates, self.deterministic, seed
+            )
+        except OipGrpcError as exc:
+            raise RemotePolicyError(str(exc)) from None
+        self.latencies_s.append(time.perf_counter() - started)
+        self.nfe = served.pop("nfe")
+        self.served = served | {"deterministic": self.deterministic}
+        return actions
+
+    def close(self) -> None:
+        """Close the gRPC channel."""
+        self._grpc.close()
+
+
+class HttpPolicy(RemotePolicy):
+    """``RemotePolicy`` over HTTP: ``url`` is the service's base URL, ``api_key`` goes in
+    ``X-API-Key``. ``encoding="raw"`` sends and receives little-endian float32
+    (``POST /act/raw``) instead of JSON (``POST /act``)."""
+
+    transport = "http"
+
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        model: str | None = None,
+        steps: int | None = None,
+        candidates: int | None = None,
+        deterministic: bool = True,
+        api_key: str | None = None,
+        env: Any = None,
+        timeout_s: float = 10.0,
+        encoding: str = "json",
+        retries: int = 3,
+        backoff_s: float = 0.1,
+        max_backoff_s: float = 1.0,
+    ):
+        if encoding not in ("json", "raw"):
+            raise RemotePolicyError(f"encoding must be 'json' or 'raw', got {encoding!r}")
+        self.encoding = encoding
+        self._api_key, self._timeout_s = api_key, timeout_s
+        super().__init__(url, model, steps, candidates, deterministic, env, retries, backoff_s, max_backoff_s)
+
+    def _connect(self, model: str | None) -> tuple[dict, str]:
+        headers = {"x-api-key": self._api_key} if self._api_key else {}
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=self._timeout_s)
+        try:
+            if model is None:
+                model = self._get("/models")["default"]
+                if model is None:
+                    raise RemotePolicyError(f"the service at {self.url} has no model loaded")
+            card = self._get(f"/models/{model}")
+        except BaseException:
+            self._http.close()
+            raise
+        return card, model
+
     def predict(self, obs: np.ndarray, seed: int | None = None) -> np.ndarray:
-        """The action for one observation."""
-        if self.transport == "grpc":
-            return self._infer_grpc(np.asarray(obs, np.float32).reshape(1, -1), seed)[0]
+        """The action for one observation (JSON: ``observation``, the one-row form)."""
         if self.encoding == "raw":
-            return self._act_raw(np.asarray(obs, np.float32).reshape(1, -1), seed)[0]
+            return super().predict(obs, seed)
         body = self._act({"observation": np.asarray(obs, np.float64).ravel().tolist()}, seed)
         return np.asarray(body["action"], np.float32)
 
     def predict_batch(self, obs_batch: np.ndarray, seed: int | None = None) -> np.ndarray:
         """Actions for a batch [B, obs_dim] in one request."""
-        if self.transport == "grpc":
-            return self._infer_grpc(np.asarray(obs_batch, np.float32).reshape(len(obs_batch), -1), seed)
         if self.encoding == "raw":
             return self._act_raw(np.asarray(obs_batch, np.float32).reshape(len(obs_batch), -1), seed)
         rows = np.asarray(obs_batch, np.float64).reshape(len(obs_batch), -1).tolist()
         return np.asarray(self._act({"observations": rows}, seed)["actions"], np.float32)
 
     def close(self) -> None:
-        """Close the connection (HTTP or gRPC channel)."""
-        (self._grpc or self._http).close()
-
-    def __enter__(self) -> RemotePolicy:
-        return self
-
-    def __exit__(self, *_exc) -> None:
-        self.close()
+        """Close the HTTP connection."""
+        self._http.close()
 
     def _act(self, body: dict, seed: int | None) -> dict:
         body["model"] = self.model
@@ -180,21 +259,6 @@ class RemotePolicy:
         self.nfe = reply.get("nfe")
         self.served = {k: reply.get(k) for k in ("steps", "candidates", "deterministic")}
         return reply
-
-    def _infer_grpc(self, obs: np.ndarray, seed: int | None) -> np.ndarray:
-        from clients.grpc_client import OipGrpcError
-
-        started = time.perf_counter()
-        try:
-            actions, _, served = self._grpc.infer(
-                self.model, obs, self.steps, self.candidates, self.deterministic, seed
-            )
-        except OipGrpcError as exc:
-            raise RemotePolicyError(str(exc)) from None
-        self.latencies_s.append(time.perf_counter() - started)
-        self.nfe = served.pop("nfe")
-        self.served = served | {"deterministic": self.deterministic}
-        return actions
 
     def _act_raw(self, obs: np.ndarray, seed: int | None) -> np.ndarray:
         params = {"model": self.model, "deterministic": str(self.deterministic).lower()}
@@ -256,3 +320,18 @@ class RemotePolicy:
                 f"{self.url}{path} answered {response.status_code} and is not a trfp policy service (wrong URL?)"
             )
         raise RemotePolicyError(f"{self.url}{path} answered {response.status_code}: {message}")
+
+
+# --transport's names, and the class each makes
+TRANSPORTS: dict[str, type[RemotePolicy]] = {cls.transport: cls for cls in (HttpPolicy, GrpcPolicy)}
+
+
+def remote_policy(url: str, transport: str = "http", **options: Any) -> RemotePolicy:
+    """The ``RemotePolicy`` of ``transport`` (``"http"`` or ``"grpc"``, as ``--transport``
+    names them) for ``url``; ``options`` are that class's keyword arguments."""
+    try:
+        cls = TRANSPORTS[transport]
+    except KeyError:
+        names = " or ".join(map(repr, TRANSPORTS))
+        raise RemotePolicyError(f"transport must be {names}, got {transport!r}") from None
+    return cls(url, **options)

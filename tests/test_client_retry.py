@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.remote import RemotePolicy, RemotePolicyError
+from clients.remote import GrpcPolicy, HttpPolicy, RemotePolicyError
 from tests.conftest import REPO
 from tests.flaky_proxy import FlakyProxy
 
@@ -55,7 +55,7 @@ def served_count(http_port: int, route: str, status: str) -> float:
 
 @pytest.mark.parametrize("how", ["close", "reset"])
 def test_a_dropped_connection_is_sent_again(http_proxy, how):
-    with RemotePolicy(http_proxy.url, model="MultiGoal-v0", retries=5, **FAST) as policy:
+    with HttpPolicy(http_proxy.url, model="MultiGoal-v0", retries=5, **FAST) as policy:
         expected = policy.predict(OBS, seed=1)
         http_proxy.reset_connections()  # the replica behind died: its connections are gone
         http_proxy.drop_next(2, how)  # and the next two connections find it dying
@@ -69,7 +69,7 @@ def test_a_dropped_connection_is_sent_again(http_proxy, how):
 
 
 def test_a_closed_port_is_tried_until_it_opens(http_proxy):
-    with RemotePolicy(http_proxy.url, model="MultiGoal-v0", retries=8, **FAST) as policy:
+    with HttpPolicy(http_proxy.url, model="MultiGoal-v0", retries=8, **FAST) as policy:
         http_proxy.close_port()
         threading.Timer(0.3, http_proxy.open_port).start()  # a replica restarting
         started = time.monotonic()
@@ -79,7 +79,7 @@ def test_a_closed_port_is_tried_until_it_opens(http_proxy):
 
 
 def test_retries_are_bounded_and_can_be_turned_off(http_proxy):
-    with RemotePolicy(http_proxy.url, model="MultiGoal-v0", retries=2, **FAST) as policy:
+    with HttpPolicy(http_proxy.url, model="MultiGoal-v0", retries=2, **FAST) as policy:
         http_proxy.reset_connections()
         http_proxy.drop_next(10)  # a replica that stays broken
         started = time.monotonic()
@@ -87,7 +87,7 @@ def test_retries_are_bounded_and_can_be_turned_off(http_proxy):
             policy.predict(OBS)
         assert time.monotonic() - started < 5 and sum(policy.retries_made.values()) == 2
     http_proxy.drop_next(0)
-    with RemotePolicy(http_proxy.url, model="MultiGoal-v0", retries=0) as policy:
+    with HttpPolicy(http_proxy.url, model="MultiGoal-v0", retries=0) as policy:
         http_proxy.close_port()
         with pytest.raises(RemotePolicyError):
             policy.predict(OBS)
@@ -97,7 +97,7 @@ def test_retries_are_bounded_and_can_be_turned_off(http_proxy):
 def test_unavailable_over_grpc_is_sent_again(grpc_proxy):
     # gRPC waits a little between two connection tries of a channel (measured: 0.4-0.6 s
     # to get past two dropped connections): more retries than the default, to be sure.
-    with RemotePolicy(grpc_proxy.target, transport="grpc", model="MultiGoal-v0", retries=10, **FAST) as policy:
+    with GrpcPolicy(grpc_proxy.target, model="MultiGoal-v0", retries=10, **FAST) as policy:
         expected = policy.predict(OBS, seed=2)
         grpc_proxy.reset_connections()
         grpc_proxy.drop_next(2, "reset")
@@ -111,7 +111,7 @@ def test_unavailable_over_grpc_is_sent_again(grpc_proxy):
 def test_an_answered_grpc_call_is_never_sent_again(server, grpc_proxy):
     route = "/inference.GRPCInferenceService/ModelInfer"
     before = served_count(server[0], route, "INVALID_ARGUMENT")
-    with RemotePolicy(grpc_proxy.target, transport="grpc", model="MultiGoal-v0", **FAST) as policy:
+    with GrpcPolicy(grpc_proxy.target, model="MultiGoal-v0", **FAST) as policy:
         with pytest.raises(RemotePolicyError, match="INVALID_ARGUMENT"):
             policy.predict(np.zeros(3, np.float32))  # MultiGoal-v0 takes 2 numbers
         assert not policy.retries_made
@@ -163,7 +163,7 @@ def fake():
 def test_502_and_503_are_sent_again(fake):
     server, url = fake
     FakeService.statuses = [503, 502]
-    with RemotePolicy(url, **FAST) as policy:
+    with HttpPolicy(url, **FAST) as policy:
         assert policy.predict(OBS).tolist() == [0.0, 0.0]
     assert FakeService.posts == 3 and policy.retries_made == {"http 503": 1, "http 502": 1}
 
@@ -172,7 +172,7 @@ def test_502_and_503_are_sent_again(fake):
 def test_other_answers_are_never_sent_again(fake, status):
     server, url = fake
     FakeService.statuses = [status]
-    with RemotePolicy(url, **FAST) as policy:
+    with HttpPolicy(url, **FAST) as policy:
         with pytest.raises(RemotePolicyError, match=str(status)):
             policy.predict(OBS)
     assert FakeService.posts == 1 and not policy.retries_made

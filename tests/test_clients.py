@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from clients.remote import RemotePolicy, RemotePolicyError
+from clients.remote import GrpcPolicy, HttpPolicy, RemotePolicyError, remote_policy
 from clients.rollout import make_vector_env, run_episodes, run_vector_episodes
 from tests.conftest import REPO, SERVED_MODEL, free_port, serve
 
@@ -130,7 +130,7 @@ def test_remote_policy_predict_and_batch(server):
     import envs.multigoal  # noqa: F401  (registers MultiGoal-v0)
 
     env = gym.make("MultiGoal-v0")
-    with RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3, env=env) as policy:
+    with HttpPolicy(server, model="MultiGoal-v0", steps=2, candidates=3, env=env) as policy:
         action = policy.predict(np.zeros(2))
         assert action.shape == (2,) and policy.nfe == (2 + 1) * 3
         batch = policy.predict_batch(np.zeros((5, 2)), seed=1)
@@ -140,14 +140,14 @@ def test_remote_policy_predict_and_batch(server):
         results = run_episodes(env, policy, 2, seed=0)
         assert len(results) == 2 and all(r.length >= 1 for r in results)
     with pytest.raises(RemotePolicyError, match="takes 2 observation values"):
-        RemotePolicy(server, model="MultiGoal-v0", env=gym.make("Hopper-v5"))
+        HttpPolicy(server, model="MultiGoal-v0", env=gym.make("Hopper-v5"))
 
 
 def test_remote_policy_raw_encoding_matches_json(server):
     obs = np.random.default_rng(0).standard_normal((4, 2))
     with (
-        RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3) as as_json,
-        RemotePolicy(server, model="MultiGoal-v0", steps=2, candidates=3, encoding="raw") as as_raw,
+        HttpPolicy(server, model="MultiGoal-v0", steps=2, candidates=3) as as_json,
+        HttpPolicy(server, model="MultiGoal-v0", steps=2, candidates=3, encoding="raw") as as_raw,
     ):
         np.testing.assert_allclose(as_raw.predict_batch(obs, seed=3), as_json.predict_batch(obs, seed=3), atol=1e-6)
         np.testing.assert_allclose(as_raw.predict(obs[0], seed=3), as_json.predict(obs[0], seed=3), atol=1e-6)
@@ -155,7 +155,7 @@ def test_remote_policy_raw_encoding_matches_json(server):
         with pytest.raises(RemotePolicyError, match="expects 2 numbers"):
             as_raw.predict_batch(np.zeros((2, 3)))
     with pytest.raises(RemotePolicyError, match="encoding must be"):
-        RemotePolicy(server, encoding="msgpack")
+        HttpPolicy(server, encoding="msgpack")
     proc = eval_cli("--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--encoding", "raw", "--json")
     assert proc.returncode == 0, proc.stderr
 
@@ -164,22 +164,24 @@ def test_remote_policy_over_grpc_matches_http(grpc_server):
     url, target = grpc_server
     obs = np.random.default_rng(0).standard_normal((4, 2))
     with (
-        RemotePolicy(url, model="MultiGoal-v0", steps=2, candidates=3, deterministic=False) as over_http,
-        RemotePolicy(target, model="MultiGoal-v0", steps=2, candidates=3, deterministic=False, transport="grpc") as g,
+        HttpPolicy(url, model="MultiGoal-v0", steps=2, candidates=3, deterministic=False) as over_http,
+        GrpcPolicy(target, model="MultiGoal-v0", steps=2, candidates=3, deterministic=False) as g,
     ):
         np.testing.assert_allclose(g.predict_batch(obs, seed=3), over_http.predict_batch(obs, seed=3), atol=1e-6)
         np.testing.assert_allclose(g.predict(obs[0], seed=3), over_http.predict(obs[0], seed=3), atol=1e-6)
         assert g.nfe == over_http.nfe and g.served == over_http.served and len(g.latencies_s) == 2
         with pytest.raises(RemotePolicyError, match="expects 2 numbers"):
             g.predict_batch(np.zeros((2, 3)))
-    with RemotePolicy(target, transport="grpc") as default:  # no model named: the service's default
-        assert default.model == "MultiGoal-v0" and default.obs_dim == 2
+    with remote_policy(target, "grpc") as default:  # no model named: the service's default
+        assert isinstance(default, GrpcPolicy) and default.model == "MultiGoal-v0" and default.obs_dim == 2
+    with pytest.raises(RemotePolicyError, match="transport must be 'http' or 'grpc', got 'udp'"):
+        remote_policy(target, "udp")
     with pytest.raises(RemotePolicyError, match="cannot reach the gRPC service"):
-        RemotePolicy(f"127.0.0.1:{free_port()}", transport="grpc", timeout_s=2)
+        GrpcPolicy(f"127.0.0.1:{free_port()}", timeout_s=2)
     with pytest.raises(RemotePolicyError, match="host:port"):
-        RemotePolicy(url, transport="grpc")
+        GrpcPolicy(url)
     with pytest.raises(RemotePolicyError, match="unknown model"):
-        RemotePolicy(target, model="nope", transport="grpc")
+        GrpcPolicy(target, model="nope")
 
 
 def test_eval_cli_over_grpc_gives_the_http_episodes(grpc_server):
@@ -212,7 +214,7 @@ def test_node_grpc_example(grpc_server):
 
 def test_vector_env_one_request_per_step(server):
     envs = make_vector_env("MultiGoal-v0", 3)
-    with RemotePolicy(server, model="MultiGoal-v0", env=envs) as policy:
+    with HttpPolicy(server, model="MultiGoal-v0", env=envs) as policy:
         results = run_vector_episodes(envs, policy, 5, seed=0)
         steps = max(r.length for r in results)
         assert len(results) == 5
