@@ -139,6 +139,20 @@ def test_dry_run_lists_the_trials_with_overrides(tmp_path):
     assert not (tmp_path / "s").exists()
 
 
+def test_a_sac_trial_gets_every_field_the_baseline_takes(tmp_path):
+    sweep = tmp_path / "sac.toml"
+    sweep.write_text(
+        TINY_SWEEP.replace("batch_size = 32", "batch_size = 32\nbuffer_size = 5000")
+        + '[variants.sac]\nmethod = "sac"\n'
+    )
+    proc = run_module("training.sweep", str(sweep), "--storage", str(tmp_path / "s"), "--dry-run", check=True)
+    sac = [line for line in proc.stdout.splitlines() if "-sac-s" in line]
+    assert len(sac) == 2 and all("training.baselines" in line for line in sac)
+    for line in sac:  # the sweep's values, not the baseline's defaults
+        assert "--buffer-size 5000" in line and "--batch-size 32" in line and "--hidden-sizes 32 32" in line
+        assert line.count("--threads") == 1 and "--threads 1" in line
+
+
 @pytest.mark.parametrize(
     "edit, words",
     [

@@ -40,7 +40,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from envs import UsageError, make_env, run_episodes, summarize
 from training.algo.numerics import flush_subnormals
-from training.run.config import CONFIG_FILE, TrainConfig, check_flags, fixed_field_changes
+from training.run.config import CONFIG_FILE, SAC_FLAGS, TrainConfig, check_flags, fixed_field_changes
 from training.run.eval_protocols import EVAL_SEED_OFFSET
 from training.run.files import atomic_open, atomic_write_bytes, atomic_write_text
 from training.run.metrics import METRICS_FILE, MetricsCSV, read_metrics, truncate_metrics
@@ -51,19 +51,7 @@ MODEL_FILE = "sac.zip"  # the final SB3 model
 RUN_FILES = (CONFIG_FILE, METRICS_FILE, MODEL_FILE)  # what a run writes beside CHECKPOINTS
 ALGORITHM = "SAC (stable-baselines3)"
 # The TrainConfig fields the command line sets; config.json records all but device and threads.
-FLAGS = (
-    "env",
-    "steps",
-    "seed",
-    "hidden_sizes",
-    "batch_size",
-    "learning_starts",
-    "buffer_size",
-    "eval_every",
-    "eval_episodes",
-    "device",
-    "threads",
-)
+FLAGS = SAC_FLAGS  # the TrainConfig fields set by flags (training.run.config)
 RECORDED = FLAGS[:-2]
 DEFAULT_STEPS = 100_000  # a baseline's budget; training.train's default is 1M
 # SB3 SAC's argument -> the TrainConfig field it takes: the hyperparameters both trainers share.

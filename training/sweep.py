@@ -42,14 +42,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs import UsageError
-from training.run.config import TrainConfig, check_flags
+from training.run.config import SAC_FLAGS, TrainConfig, check_flags
 from training.run.files import atomic_write_text
 from training.run.metrics import read_metrics
 
 TRIAL_FILE = "trial.json"  # a trial's identity and status, in its folder
 SWEEP_FILE = "sweep-{name}.json"  # the sweep's trials, in the storage folder (sweeps may share one)
 LOG_FILE = "log.txt"
-SAC_FIELDS = ("env", "steps", "seed", "hidden_sizes", "batch_size", "learning_starts", "eval_every", "eval_episodes")
 
 
 @dataclass
@@ -72,7 +71,9 @@ class Trial:
         """The trainer's command line (resumable) for this trial."""
         if self.method == "sac":
             args = ["-m", "training.baselines", "--resume", "--threads", "1", "--out", self.folder]
-            for key in SAC_FIELDS:
+            for key in SAC_FLAGS:
+                if key == "threads":
+                    continue  # one thread per trial, above
                 value = self.config[key]
                 flag = "--" + key.replace("_", "-")
                 args += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]

@@ -142,6 +142,23 @@ class TrainConfig:
         return cls(**data)
 
 
+# The TrainConfig fields the SAC baseline (training.baselines) takes as flags, each
+# ``--field-name``; every other field keeps its default there. A sweep's SAC trial passes
+# these (threads pinned to 1 like every trial).
+SAC_FLAGS = (
+    "env",
+    "steps",
+    "seed",
+    "hidden_sizes",
+    "batch_size",
+    "learning_starts",
+    "buffer_size",
+    "eval_every",
+    "eval_episodes",
+    "device",
+    "threads",
+)
+
 # Fields that may change when a run is resumed; any other difference is refused. The one
 # rule for both trainers: training.train and the SAC baseline (training.baselines).
 RESUMABLE_FIELDS = frozenset({"steps", "device", "threads", "precision"})
