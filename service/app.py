@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -107,6 +108,22 @@ def body_limit(settings: Settings, registry: ModelRegistry | None) -> int:
     return settings.max_batch * widest * JSON_BYTES_PER_VALUE + BODY_OVERHEAD_BYTES
 
 
+def cached_body_limit(settings: Settings, core: Callable[[], ActingCore | None]) -> Callable[[], int]:
+    """``body_limit`` for the models loaded now, computed again only when a reload swaps the
+    registry's dict of models (it scans every model: ~10 us a request otherwise)."""
+    cached: list = [object(), 0]  # [the models dict the limit was computed for, the limit]
+
+    def limit() -> int:
+        acting = core()
+        registry = acting.registry if acting is not None else None
+        models = registry.models if registry is not None else None
+        if models is not cached[0]:
+            cached[:] = [models, body_limit(settings, registry)]
+        return cached[1]
+
+    return limit
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service app; ``settings`` default to the ``TRFP_*`` environment."""
     settings = settings or load_settings()
@@ -151,7 +168,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     core = lambda: getattr(app.state, "core", None)  # noqa: E731 - set by the lifespan
-    app.add_middleware(BodyLimit, limit=lambda: body_limit(settings, core().registry if core() else None))
+    app.add_middleware(BodyLimit, limit=cached_body_limit(settings, core))
     key = settings.api_key.get_secret_value() if settings.api_key else None
     app.add_middleware(AccessGate, api_key=key, public_paths=settings.public_paths)  # before any body is read
     draining = lambda: core() is not None and core().draining

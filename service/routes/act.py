@@ -8,15 +8,18 @@ actions back into its own reply.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
+from fastapi.routing import APIRoute
 from pydantic import ValidationError
 
 from model_format.runtime import OnnxPolicy
-from service.core import check_batch_size, check_width
+from service.core import ActingCore, check_batch_size, check_width
 from service.errors import InvalidInput, UnsupportedMediaType
 from service.routes import Core
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
@@ -25,6 +28,17 @@ from service.settings import Settings
 RAW_TYPE = "application/octet-stream"
 
 router = APIRouter(tags=["act"])
+
+
+class RequestOnlyRoute(APIRoute):
+    """A route whose endpoint takes only the ``Request`` and returns its own ``Response``:
+    called directly, without FastAPI's request handler (its dependency solving, body
+    sniffing and response handling cost ~40 us a request and have nothing to do here).
+    The OpenAPI document is still built from the route's declaration."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        """The endpoint itself: ``endpoint(request) -> Response``."""
+        return self.endpoint
 
 
 def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
@@ -88,23 +102,12 @@ def parse_act_request(raw: bytes) -> ActRequest:
         raise RequestValidationError([e | {"loc": ("body", *e["loc"])} for e in exc.errors()]) from None
 
 
-# /act first: routes are matched in order, and it is the hot one.
-@router.post(
-    "/act",
-    response_model=ActResponse,
-    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
-    openapi_extra={
-        "requestBody": {
-            "content": {"application/json": {"schema": inline_refs(ActRequest.model_json_schema())}},
-            "required": True,
-        }
-    },
-)
-async def act(request: Request, core: Core) -> Response:
+async def act(request: Request) -> Response:
     """Sample actions for one observation or a batch."""
-    # The hot path: the route reads its own body (no dependencies for FastAPI to solve, no
-    # JSON decoded twice) and sends its own reply (FastAPI would re-validate a returned
-    # model); pydantic's Rust core reads and writes the JSON.
+    # The hot path: the route reads its own body (no FastAPI request handler, no JSON
+    # decoded twice; pydantic's Rust core validates it) and sends its own reply (FastAPI
+    # would re-validate a returned model).
+    core: ActingCore = request.app.state.core
     body = parse_act_request(await request.body())
     single = body.observation is not None
     field = "observation" if single else "observations"
@@ -136,6 +139,23 @@ async def act(request: Request, core: Core) -> Response:
     else:
         reply["actions"], reply["q_values"] = result.actions.tolist(), result.q_values.tolist()
     return Response(json.dumps(reply, separators=(",", ":")), media_type="application/json")
+
+
+# /act first: routes are matched in order, and it is the hot one.
+router.add_api_route(
+    "/act",
+    act,
+    methods=["POST"],
+    route_class_override=RequestOnlyRoute,
+    response_model=ActResponse,
+    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
+    openapi_extra={
+        "requestBody": {
+            "content": {"application/json": {"schema": inline_refs(ActRequest.model_json_schema())}},
+            "required": True,
+        }
+    },
+)
 
 
 @router.post(
