@@ -79,13 +79,36 @@ _TWO_TO_MINUS_32 = 2.0**-32
 _U64 = 2**64
 
 
+_OFFSETS: dict[int, np.ndarray] = {}  # count -> (1..count) * gamma, the per-output offsets
+
+
+def _offsets(count: int) -> np.ndarray:
+    offsets = _OFFSETS.get(count)
+    if offsets is None:
+        offsets = np.arange(1, count + 1, dtype=np.uint64) * SPLITMIX_GAMMA
+        offsets.flags.writeable = False
+        if len(_OFFSETS) < 256:  # a few (candidates, act_dim, tail) shapes in practice
+            _OFFSETS[count] = offsets
+    return offsets
+
+
 def splitmix64(seeds: np.ndarray, count: int) -> np.ndarray:
     """The first ``count`` outputs of SplitMix64 started from each seed: [len(seeds), count]
     uint64, output c = mix(seed + (c + 1) * gamma) (all arithmetic modulo 2**64)."""
-    z = seeds[:, None] + (np.arange(1, count + 1, dtype=np.uint64) * SPLITMIX_GAMMA)[None, :]
-    z = (z ^ (z >> np.uint64(30))) * _MIX1
-    z = (z ^ (z >> np.uint64(27))) * _MIX2
-    return z ^ (z >> np.uint64(31))
+    # In place, the offsets cached: a single request's noise is a few dozen numbers, where
+    # each numpy call's ~1 us, not the arithmetic, is the cost.
+    z = seeds[:, None] + _offsets(count)
+    z ^= z >> np.uint64(30)
+    z *= _MIX1
+    z ^= z >> np.uint64(27)
+    z *= _MIX2
+    z ^= z >> np.uint64(31)
+    return z
+
+
+# 2 pi / 2**32: the angle is lo * this, bit for bit 2 pi * (lo / 2**32) (a power of two
+# scales exactly), one numpy call fewer.
+_ANGLE_PER_WORD = 2.0 * np.pi * _TWO_TO_MINUS_32
 
 
 def standard_normals(words: np.ndarray) -> np.ndarray:
@@ -95,9 +118,17 @@ def standard_normals(words: np.ndarray) -> np.ndarray:
     bits u2 = lo / 2**32 in [0, 1); z = sqrt(-2 ln u1) cos(2 pi u2), in float64. The cosine
     branch alone is exactly normal (radius and angle are independent); |z| <= 6.66.
     """
-    u1 = ((words >> np.uint64(32)).astype(np.float64) + 1.0) * _TWO_TO_MINUS_32
-    u2 = (words & np.uint64(0xFFFFFFFF)).astype(np.float64) * _TWO_TO_MINUS_32
-    return (np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)).astype(np.float32)
+    radius = (words >> np.uint64(32)).astype(np.float64)
+    radius += 1.0
+    radius *= _TWO_TO_MINUS_32
+    np.log(radius, out=radius)
+    radius *= -2.0
+    np.sqrt(radius, out=radius)
+    angle = (words & np.uint64(0xFFFFFFFF)).astype(np.float64)
+    angle *= _ANGLE_PER_WORD
+    np.cos(angle, out=angle)
+    radius *= angle
+    return radius.astype(np.float32)
 
 
 def draw_noise(
@@ -112,10 +143,15 @@ def draw_noise(
     generator and the same rule applies.
     """
     if seed is None:
-        seed = int(unseeded_rng().integers(0, _U64, dtype=np.uint64))
+        # The generator's next raw 64-bit word: what integers(0, 2**64, uint64) returns,
+        # without its ~2 us of argument handling.
+        seed = unseeded_rng().bit_generator.random_raw()
     per_row = candidates * act_dim
-    rows = (np.arange(batch, dtype=np.uint64) + np.uint64(seed % _U64)) if batch else np.zeros(0, np.uint64)
+    rows = np.arange(batch, dtype=np.uint64)
+    rows += np.uint64(seed % _U64)
     normals = standard_normals(splitmix64(rows, per_row * (1 + tail_steps)))
+    if not tail_steps:  # deterministic: no tail, and no slicing of an empty one
+        return normals.reshape(batch, candidates, act_dim), np.empty((0, batch, candidates, act_dim), np.float32)
     u0 = normals[:, :per_row].reshape(batch, candidates, act_dim)
     eps = normals[:, per_row:].reshape(batch, tail_steps, candidates, act_dim).transpose(1, 0, 2, 3)
     return u0, np.ascontiguousarray(eps)
