@@ -11,6 +11,7 @@ type, a header or a message class.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Awaitable, Callable
 from typing import NamedTuple
 
@@ -160,6 +161,12 @@ def check_outputs(policy: OnnxPolicy, result: Actions, field: str, single: bool)
     to see, naming the observation, never a 200."""
     # NaN fails both comparisons, so one pass checks finiteness and the box (the box's
     # bounds are finite: the card refuses others).
+    if result.actions.shape[0] == 1:
+        # One row as Python floats (exact copies of the float32 values): ~2 us where the
+        # numpy checks below cost ~6-10 us; a failure falls through to them for its row.
+        row, q = result.actions[0].tolist(), float(result.q_values[0])
+        if math.isfinite(q) and all(lo <= x <= hi for x, lo, hi in zip(row, policy.low.tolist(), policy.high.tolist())):
+            return
     inside = (result.actions >= policy.low) & (result.actions <= policy.high)
     if inside.all() and np.isfinite(result.q_values).all():
         return
