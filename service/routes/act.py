@@ -7,6 +7,7 @@ actions back into its own reply.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable, Coroutine
 from typing import Any
@@ -19,7 +20,7 @@ from fastapi.routing import APIRoute
 from pydantic import ValidationError
 
 from model_format.runtime import OnnxPolicy
-from service.core import ActingCore, check_batch_size, check_width
+from service.core import Acted, ActingCore, check_batch_size, check_width
 from service.errors import InvalidInput, UnsupportedMediaType
 from service.routes import Core
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
@@ -102,6 +103,26 @@ def parse_act_request(raw: bytes) -> ActRequest:
         raise RequestValidationError([e | {"loc": ("body", *e["loc"])} for e in exc.errors()]) from None
 
 
+@functools.lru_cache(maxsize=256)
+def json_string(value: str) -> str:
+    """``value`` as a JSON string, as ``json.dumps`` writes it (model names: a few, cached)."""
+    return json.dumps(value)
+
+
+def single_reply(done: Acted) -> str:
+    """``/act``'s reply to one observation: the bytes ``json.dumps(reply, separators=(",",
+    ":"))`` writes for the same fields in the same order, formatted directly (~3 us less).
+    ``json`` writes a finite float as its ``repr``, and ``check_outputs`` passed only
+    finite actions and scores."""
+    result = done.result
+    action = ",".join(map(repr, result.actions[0].tolist()))
+    return (
+        f'{{"model":{json_string(done.model)},"steps":{done.steps},"candidates":{done.candidates},'
+        f'"deterministic":{"true" if done.deterministic else "false"},"nfe":{result.nfe},'
+        f'"action":[{action}],"q_value":{float(result.q_values[0])!r}}}'
+    )
+
+
 async def act(request: Request) -> Response:
     """Sample actions for one observation or a batch."""
     # The hot path: the route reads its own body (no FastAPI request handler, no JSON
@@ -125,6 +146,8 @@ async def act(request: Request) -> Response:
         field=field,
     )
     result = done.result
+    if single:
+        return Response(single_reply(done), media_type="application/json")
     # ActResponse's fields, written by the json module: no model built per request (the
     # schema above documents the reply; tests check the two agree).
     reply = {
@@ -134,10 +157,7 @@ async def act(request: Request) -> Response:
         "deterministic": done.deterministic,
         "nfe": result.nfe,
     }
-    if single:
-        reply["action"], reply["q_value"] = result.actions[0].tolist(), float(result.q_values[0])
-    else:
-        reply["actions"], reply["q_values"] = result.actions.tolist(), result.q_values.tolist()
+    reply["actions"], reply["q_values"] = result.actions.tolist(), result.q_values.tolist()
     return Response(json.dumps(reply, separators=(",", ":")), media_type="application/json")
 
 
