@@ -142,6 +142,26 @@ def test_model_routes_health_and_docs(client):
     assert client.get("/docs").status_code == 200
 
 
+def test_raw_query_reads_the_declared_query_parameters(client):
+    # /act/raw's requests are answered by act_raw_direct, whose RawQuery must validate what
+    # the documented Query parameters of act_raw declare.
+    from service.routes.act import RawQuery
+
+    def constraints(schema: dict) -> dict:
+        return {k: v for k, v in schema.items() if k not in ("title", "description") and (k, v) != ("default", None)}
+
+    declared = client.get("/openapi.json").json()["paths"]["/act/raw"]["post"]["parameters"]
+    assert {p["name"]: constraints(p["schema"]) for p in declared if p["in"] == "query"} == {
+        name: constraints(schema) for name, schema in RawQuery.model_json_schema()["properties"].items()
+    }
+    raw = {"content-type": "application/octet-stream"}
+    bad = client.post("/act/raw?steps=0&seed=x&steps=2&candidates=0", content=b"", headers=raw)
+    assert bad.status_code == 422 and [(d["field"], d["type"]) for d in bad.json()["detail"]] == [
+        ("query.candidates", "greater_than_equal"),
+        ("query.seed", "int_parsing"),
+    ]  # a repeated parameter: its last value, as FastAPI reads it
+
+
 def test_api_key(model_dir, monkeypatch):
     monkeypatch.setenv("TRFP_MODEL_DIR", str(model_dir))
     monkeypatch.setenv("TRFP_API_KEY", "s3cret")

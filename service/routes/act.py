@@ -17,7 +17,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from fastapi.routing import APIRoute
-from pydantic import ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from model_format.runtime import OnnxPolicy
 from service.core import Acted, ActingCore, check_batch_size, check_width
@@ -31,15 +31,38 @@ RAW_TYPE = "application/octet-stream"
 router = APIRouter(tags=["act"])
 
 
-class RequestOnlyRoute(APIRoute):
-    """A route whose endpoint takes only the ``Request`` and returns its own ``Response``:
-    called directly, without FastAPI's request handler (its dependency solving, body
-    sniffing and response handling cost ~40 us a request and have nothing to do here).
-    The OpenAPI document is still built from the route's declaration."""
+def request_only(handler: Callable[[Request], Coroutine[Any, Any, Response]]) -> type[APIRoute]:
+    """A route class that answers with ``handler(request)`` directly, without FastAPI's
+    request handler: its dependency and parameter solving, body sniffing and response
+    handling cost ~40 us a request on ``/act`` and ~0.2 ms on ``/act/raw`` (its query
+    parameters), and the handler does what of it applies. The OpenAPI document is still
+    built from the route's declared endpoint."""
 
-    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        """The endpoint itself: ``endpoint(request) -> Response``."""
-        return self.endpoint
+    class RequestOnlyRoute(APIRoute):
+        def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+            return handler
+
+    return RequestOnlyRoute
+
+
+class RawQuery(BaseModel):
+    """``/act/raw``'s query parameters, validated as FastAPI validates the declared
+    ``Query`` parameters of ``act_raw`` (the same constraints; tests compare the answers)."""
+
+    model: str | None = None
+    steps: int | None = Field(None, ge=1)
+    candidates: int | None = Field(None, ge=1)
+    deterministic: bool = True
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+
+
+def raw_query(request: Request) -> RawQuery:
+    """The query parameters (a repeated one: its last value, as FastAPI reads it); refusals
+    are the 422s FastAPI gives, each named under ``query``."""
+    try:
+        return RawQuery.model_validate(dict(request.query_params))
+    except ValidationError as exc:
+        raise RequestValidationError([e | {"loc": ("query", *e["loc"])} for e in exc.errors()]) from None
 
 
 def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
@@ -166,7 +189,7 @@ router.add_api_route(
     "/act",
     act,
     methods=["POST"],
-    route_class_override=RequestOnlyRoute,
+    route_class_override=request_only(act),
     response_model=ActResponse,
     responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
     openapi_extra={
@@ -178,21 +201,6 @@ router.add_api_route(
 )
 
 
-@router.post(
-    "/act/raw",
-    response_class=Response,
-    responses={
-        200: {
-            "content": {RAW_TYPE: {}},
-            "description": "actions [B, act_dim] then q_values [B], little-endian float32; "
-            "headers X-Trfp-Shape (B,act_dim), X-Trfp-Model, X-Trfp-Steps, X-Trfp-Candidates, X-Trfp-Nfe",
-        },
-        404: {"model": ErrorBody},
-        401: {"model": ErrorBody},
-        415: {"model": ErrorBody},
-    },
-    openapi_extra={"requestBody": {"content": {RAW_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
-)
 async def act_raw(
     request: Request,
     core: Core,
@@ -205,6 +213,27 @@ async def act_raw(
     """``/act`` for high-rate clients: the body is raw little-endian float32 observations
     ([B, obs_dim], row-major; ``X-Trfp-Shape: B,obs_dim`` optional), the options are query
     parameters, and the reply is raw float32 too. Errors answer JSON, as on ``/act``."""
+    # The declaration FastAPI documents; requests are answered by act_raw_direct.
+    return await answer_raw(request, core, model, steps, candidates, deterministic, seed)
+
+
+async def act_raw_direct(request: Request) -> Response:
+    """``act_raw`` with its query parameters read by ``raw_query``."""
+    query = raw_query(request)
+    core: ActingCore = request.app.state.core
+    return await answer_raw(request, core, query.model, query.steps, query.candidates, query.deterministic, query.seed)
+
+
+async def answer_raw(
+    request: Request,
+    core: ActingCore,
+    model: str | None,
+    steps: int | None,
+    candidates: int | None,
+    deterministic: bool,
+    seed: int | None,
+) -> Response:
+    """``/act/raw``'s answer, its query parameters validated."""
 
     def decode(policy):
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -237,3 +266,23 @@ async def act_raw(
         "x-trfp-nfe": str(result.nfe),
     }
     return Response(payload, media_type=RAW_TYPE, headers=headers)
+
+
+router.add_api_route(
+    "/act/raw",
+    act_raw,
+    methods=["POST"],
+    route_class_override=request_only(act_raw_direct),
+    response_class=Response,
+    responses={
+        200: {
+            "content": {RAW_TYPE: {}},
+            "description": "actions [B, act_dim] then q_values [B], little-endian float32; "
+            "headers X-Trfp-Shape (B,act_dim), X-Trfp-Model, X-Trfp-Steps, X-Trfp-Candidates, X-Trfp-Nfe",
+        },
+        404: {"model": ErrorBody},
+        401: {"model": ErrorBody},
+        415: {"model": ErrorBody},
+    },
+    openapi_extra={"requestBody": {"content": {RAW_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
+)
