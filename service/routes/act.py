@@ -34,8 +34,8 @@ router = APIRouter(tags=["act"])
 def request_only(handler: Callable[[Request], Coroutine[Any, Any, Response]]) -> type[APIRoute]:
     """A route class that answers with ``handler(request)`` directly, without FastAPI's
     request handler: its dependency and parameter solving, body sniffing and response
-    handling cost ~40 us a request on ``/act`` and ~0.2 ms on ``/act/raw`` (its query
-    parameters), and the handler does what of it applies. The OpenAPI document is still
+    handling cost ~90 us a request on ``/act`` and ~0.15 ms on ``/act/raw`` (its query
+    parameters) in process, and the handler does what of it applies. The OpenAPI document is still
     built from the route's declared endpoint."""
 
     class RequestOnlyRoute(APIRoute):
