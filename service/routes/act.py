@@ -7,16 +7,20 @@ actions back into its own reply.
 
 from __future__ import annotations
 
+import functools
 import json
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
-from pydantic import ValidationError
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, Field, ValidationError
 
 from model_format.runtime import OnnxPolicy
-from service.core import check_batch_size, check_width
+from service.core import Acted, ActingCore, check_batch_size, check_width
 from service.errors import InvalidInput, UnsupportedMediaType
 from service.routes import Core
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
@@ -25,6 +29,40 @@ from service.settings import Settings
 RAW_TYPE = "application/octet-stream"
 
 router = APIRouter(tags=["act"])
+
+
+def request_only(handler: Callable[[Request], Coroutine[Any, Any, Response]]) -> type[APIRoute]:
+    """A route class that answers with ``handler(request)`` directly, without FastAPI's
+    request handler: its dependency and parameter solving, body sniffing and response
+    handling cost ~90 us a request on ``/act`` and ~0.15 ms on ``/act/raw`` (its query
+    parameters) in process, and the handler does what of it applies. The OpenAPI document is still
+    built from the route's declared endpoint."""
+
+    class RequestOnlyRoute(APIRoute):
+        def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+            return handler
+
+    return RequestOnlyRoute
+
+
+class RawQuery(BaseModel):
+    """``/act/raw``'s query parameters, validated as FastAPI validates the declared
+    ``Query`` parameters of ``act_raw`` (the same constraints; tests compare the answers)."""
+
+    model: str | None = None
+    steps: int | None = Field(None, ge=1)
+    candidates: int | None = Field(None, ge=1)
+    deterministic: bool = True
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+
+
+def raw_query(request: Request) -> RawQuery:
+    """The query parameters (a repeated one: its last value, as FastAPI reads it); refusals
+    are the 422s FastAPI gives, each named under ``query``."""
+    try:
+        return RawQuery.model_validate(dict(request.query_params))
+    except ValidationError as exc:
+        raise RequestValidationError([e | {"loc": ("query", *e["loc"])} for e in exc.errors()]) from None
 
 
 def observation_batch(policy: OnnxPolicy, settings: Settings, rows: list, field: str, single: bool) -> np.ndarray:
@@ -88,23 +126,32 @@ def parse_act_request(raw: bytes) -> ActRequest:
         raise RequestValidationError([e | {"loc": ("body", *e["loc"])} for e in exc.errors()]) from None
 
 
-# /act first: routes are matched in order, and it is the hot one.
-@router.post(
-    "/act",
-    response_model=ActResponse,
-    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
-    openapi_extra={
-        "requestBody": {
-            "content": {"application/json": {"schema": inline_refs(ActRequest.model_json_schema())}},
-            "required": True,
-        }
-    },
-)
-async def act(request: Request, core: Core) -> Response:
+@functools.lru_cache(maxsize=256)
+def json_string(value: str) -> str:
+    """``value`` as a JSON string, as ``json.dumps`` writes it (model names: a few, cached)."""
+    return json.dumps(value)
+
+
+def single_reply(done: Acted) -> str:
+    """``/act``'s reply to one observation: the bytes ``json.dumps(reply, separators=(",",
+    ":"))`` writes for the same fields in the same order, formatted directly (~3 us less).
+    ``json`` writes a finite float as its ``repr``, and ``check_outputs`` passed only
+    finite actions and scores."""
+    result = done.result
+    action = ",".join(map(repr, result.actions[0].tolist()))
+    return (
+        f'{{"model":{json_string(done.model)},"steps":{done.steps},"candidates":{done.candidates},'
+        f'"deterministic":{"true" if done.deterministic else "false"},"nfe":{result.nfe},'
+        f'"action":[{action}],"q_value":{float(result.q_values[0])!r}}}'
+    )
+
+
+async def act(request: Request) -> Response:
     """Sample actions for one observation or a batch."""
-    # The hot path: the route reads its own body (no dependencies for FastAPI to solve, no
-    # JSON decoded twice) and sends its own reply (FastAPI would re-validate a returned
-    # model); pydantic's Rust core reads and writes the JSON.
+    # The hot path: the route reads its own body (no FastAPI request handler, no JSON
+    # decoded twice; pydantic's Rust core validates it) and sends its own reply (FastAPI
+    # would re-validate a returned model).
+    core: ActingCore = request.app.state.core
     body = parse_act_request(await request.body())
     single = body.observation is not None
     field = "observation" if single else "observations"
@@ -122,6 +169,8 @@ async def act(request: Request, core: Core) -> Response:
         field=field,
     )
     result = done.result
+    if single:
+        return Response(single_reply(done), media_type="application/json")
     # ActResponse's fields, written by the json module: no model built per request (the
     # schema above documents the reply; tests check the two agree).
     reply = {
@@ -131,28 +180,27 @@ async def act(request: Request, core: Core) -> Response:
         "deterministic": done.deterministic,
         "nfe": result.nfe,
     }
-    if single:
-        reply["action"], reply["q_value"] = result.actions[0].tolist(), float(result.q_values[0])
-    else:
-        reply["actions"], reply["q_values"] = result.actions.tolist(), result.q_values.tolist()
+    reply["actions"], reply["q_values"] = result.actions.tolist(), result.q_values.tolist()
     return Response(json.dumps(reply, separators=(",", ":")), media_type="application/json")
 
 
-@router.post(
-    "/act/raw",
-    response_class=Response,
-    responses={
-        200: {
-            "content": {RAW_TYPE: {}},
-            "description": "actions [B, act_dim] then q_values [B], little-endian float32; "
-            "headers X-Trfp-Shape (B,act_dim), X-Trfp-Model, X-Trfp-Steps, X-Trfp-Candidates, X-Trfp-Nfe",
-        },
-        404: {"model": ErrorBody},
-        401: {"model": ErrorBody},
-        415: {"model": ErrorBody},
+# /act first: routes are matched in order, and it is the hot one.
+router.add_api_route(
+    "/act",
+    act,
+    methods=["POST"],
+    route_class_override=request_only(act),
+    response_model=ActResponse,
+    responses={404: {"model": ErrorBody}, 401: {"model": ErrorBody}},
+    openapi_extra={
+        "requestBody": {
+            "content": {"application/json": {"schema": inline_refs(ActRequest.model_json_schema())}},
+            "required": True,
+        }
     },
-    openapi_extra={"requestBody": {"content": {RAW_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
 )
+
+
 async def act_raw(
     request: Request,
     core: Core,
@@ -165,6 +213,27 @@ async def act_raw(
     """``/act`` for high-rate clients: the body is raw little-endian float32 observations
     ([B, obs_dim], row-major; ``X-Trfp-Shape: B,obs_dim`` optional), the options are query
     parameters, and the reply is raw float32 too. Errors answer JSON, as on ``/act``."""
+    # The declaration FastAPI documents; requests are answered by act_raw_direct.
+    return await answer_raw(request, core, model, steps, candidates, deterministic, seed)
+
+
+async def act_raw_direct(request: Request) -> Response:
+    """``act_raw`` with its query parameters read by ``raw_query``."""
+    query = raw_query(request)
+    core: ActingCore = request.app.state.core
+    return await answer_raw(request, core, query.model, query.steps, query.candidates, query.deterministic, query.seed)
+
+
+async def answer_raw(
+    request: Request,
+    core: ActingCore,
+    model: str | None,
+    steps: int | None,
+    candidates: int | None,
+    deterministic: bool,
+    seed: int | None,
+) -> Response:
+    """``/act/raw``'s answer, its query parameters validated."""
 
     def decode(policy):
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -197,3 +266,23 @@ async def act_raw(
         "x-trfp-nfe": str(result.nfe),
     }
     return Response(payload, media_type=RAW_TYPE, headers=headers)
+
+
+router.add_api_route(
+    "/act/raw",
+    act_raw,
+    methods=["POST"],
+    route_class_override=request_only(act_raw_direct),
+    response_class=Response,
+    responses={
+        200: {
+            "content": {RAW_TYPE: {}},
+            "description": "actions [B, act_dim] then q_values [B], little-endian float32; "
+            "headers X-Trfp-Shape (B,act_dim), X-Trfp-Model, X-Trfp-Steps, X-Trfp-Candidates, X-Trfp-Nfe",
+        },
+        404: {"model": ErrorBody},
+        401: {"model": ErrorBody},
+        415: {"model": ErrorBody},
+    },
+    openapi_extra={"requestBody": {"content": {RAW_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
+)
