@@ -20,9 +20,6 @@ from tests.conftest import REPO, SERVED_MODEL, free_port, serve
 
 SHIPPED = REPO / "models"
 EVAL = [sys.executable, str(REPO / "clients" / "eval.py")]
-# Seed 0, one-step protocol: the shipped Walker2d-v5 walks the whole 1000 steps here (4455);
-# a fall or a random policy stays far below.
-WALKER_MIN_RETURN = 1000.0
 
 
 @pytest.fixture(scope="module")
@@ -77,13 +74,31 @@ def test_eval_cli_shipped_mujoco_model(server):
 
 
 @pytest.mark.skipif(not (SHIPPED / "Walker2d-v5").is_dir(), reason="no shipped Walker2d-v5")
-def test_eval_cli_shipped_default_walker2d_walks(server):
-    # The README's command with the shipped default model: one-step protocol, one seeded episode.
+def test_eval_cli_shipped_default_walker2d_is_the_in_process_episode(server):
+    # The README's command with the shipped default model (one-step protocol, one seeded
+    # episode) against the same episode acted in process: env seed 0, each step's noise
+    # seed drawn from default_rng(0), as clients.rollout draws them. Served actions come
+    # back as JSON floats that hold the float32 values exactly, so the returns are equal.
+    from envs import make_env
+    from envs import run_episodes as run_env_episodes
+    from model_format.runtime import OnnxPolicy
+
     proc = eval_cli("--env", "Walker2d-v5", "--url", server, "--episodes", "1", "--steps", "1", "--json")
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["nfe"] == 4 and summary["model"] == "Walker2d-v5"
-    assert summary["return_mean"] > WALKER_MIN_RETURN
+    policy, env, noise_seeds = OnnxPolicy(SHIPPED / "Walker2d-v5"), make_env("Walker2d-v5"), np.random.default_rng(0)
+    card = policy.card.sampler
+
+    def act(obs):
+        seed = int(noise_seeds.integers(2**31))
+        return policy.act(obs[None].astype(np.float32), 1, card.default_candidates, True, seed).actions[0]
+
+    (episode,) = run_env_episodes(env, act, 1, 0)
+    env.close()
+    assert (
+        summary["return_mean"] == episode.ret and summary["return_mean"] > 100
+    )  # random actions: at most 23 over 20 episodes
 
 
 class NotOurs(BaseHTTPRequestHandler):
