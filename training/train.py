@@ -18,7 +18,6 @@ import collections
 import dataclasses
 import json
 import shlex
-import signal
 import sys
 import time
 from pathlib import Path
@@ -55,6 +54,7 @@ from training.run.config import TrainConfig, add_config_arguments, config_differ
 from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 from training.run.metrics import MetricsCSV, truncate_metrics
 from training.run.replay import replay
+from training.run.stop import StopRequest
 
 
 def evaluate_protocols(agent: TRFPAgent, env, config: TrainConfig) -> dict[str, dict]:
@@ -98,25 +98,6 @@ def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> bool:
     if diffs:
         raise UsageError(f"{out} was run with another config; change back " + ", ".join(diffs))
     return True
-
-
-class StopRequest:
-    """Set by SIGINT or SIGTERM while installed; the loop then stops and checkpoints."""
-
-    def __init__(self) -> None:
-        self.signal = 0
-        self._previous: dict = {}
-
-    def __enter__(self) -> StopRequest:
-        self._previous = {s: signal.signal(s, self._request) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *_exc) -> None:
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-
-    def _request(self, signum, _frame) -> None:
-        self.signal = signum
 
 
 class TrainingRun:
