@@ -7,6 +7,8 @@ or to sync to object storage, and it grows only by what is new:
                                               file below with its sha256
     checkpoint/state-000123456.pt             networks, target networks, optimizers,
                                               temperature, RNG states, counters
+                                              (the SAC baseline's: state-000123456.zip,
+                                              SB3's model zip, ``SB3_STATE_SUFFIX``)
     checkpoint/actions/000000000-000010000.npz
                                               immutable chunks: the actions sent to
                                               ``env.step`` and where episodes ended
@@ -48,6 +50,11 @@ CHECKPOINT_DIR = "checkpoint"
 MANIFEST_FILE = "manifest.json"
 ACTIONS_DIR = "actions"
 CHECKPOINT_FORMAT = 2
+TRFP_STATE_SUFFIX = ".pt"  # training.train's state file: a torch file of ``Checkpoint``
+# The SAC baseline's (training.baselines): SB3's model zip. The manifest and the chunks
+# are the same for both trainers; the state file's suffix says which one wrote it.
+SB3_STATE_SUFFIX = ".zip"
+STATE_WRITERS = {TRFP_STATE_SUFFIX: "training.train", SB3_STATE_SUFFIX: "training.baselines"}
 PRECISION_CHANGES = "precision_changes"  # config.json's record of --precision switched on resume
 # Packages whose major version must match on resume: another major may step the env differently.
 ENV_PACKAGES = ("gymnasium", "mujoco")
@@ -276,14 +283,19 @@ def save_checkpoint(run_dir: Path, state: Checkpoint, manifest: Manifest) -> Man
     """
     import torch
 
-    folder = checkpoint_dir(run_dir)
-    folder.mkdir(parents=True, exist_ok=True)
     blob = io.BytesIO()
     torch.save({f.name: getattr(state, f.name) for f in dataclasses.fields(Checkpoint)}, blob)
-    data = blob.getvalue()
-    name = f"state-{state.step:09d}.pt"
+    return commit_state(run_dir, manifest, state.step, blob.getvalue(), TRFP_STATE_SUFFIX)
+
+
+def commit_state(run_dir: Path, manifest: Manifest, step: int, data: bytes, suffix: str) -> Manifest:
+    """Write ``data`` as the state file ``state-STEP{suffix}``, then the manifest naming it
+    (the commit point), then remove the files it no longer names. Returns the manifest."""
+    folder = checkpoint_dir(run_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    name = f"state-{step:09d}{suffix}"
     atomic_write_bytes(folder / name, data)
-    manifest = dataclasses.replace(manifest, step=state.step, state_file=name, state_sha256=sha256_bytes(data))
+    manifest = dataclasses.replace(manifest, step=step, state_file=name, state_sha256=sha256_bytes(data))
     atomic_write_text(folder / MANIFEST_FILE, manifest.to_json())
     remove_unlisted_files(run_dir, manifest)
     return manifest
@@ -294,7 +306,8 @@ def remove_unlisted_files(run_dir: Path, manifest: Manifest) -> None:
     a run that went on past the checkpoint it is resumed from)."""
     folder = checkpoint_dir(run_dir)
     keep = {manifest.state_file, *(c.file for c in manifest.chunks)}
-    for path in [*folder.glob("state-*.pt"), *folder.glob(f"{ACTIONS_DIR}/*.npz")]:
+    states = [p for p in folder.glob("state-*") if p.suffix in STATE_WRITERS]
+    for path in [*states, *folder.glob(f"{ACTIONS_DIR}/*.npz")]:
         if path.relative_to(folder).as_posix() not in keep:
             path.unlink(missing_ok=True)
 
@@ -321,14 +334,28 @@ def _read_checked(path: Path, sha256: str, what: str) -> bytes:
     return data
 
 
+def read_state(run_dir: Path, suffix: str) -> tuple[bytes, Manifest]:
+    """The bytes of the state file (sha256 checked) and the manifest; ``CheckpointError``
+    if the state file is not of the trainer whose suffix is ``suffix``."""
+    manifest = load_manifest(run_dir)
+    path = checkpoint_dir(run_dir) / manifest.state_file
+    if path.suffix != suffix:
+        writer = STATE_WRITERS.get(path.suffix)
+        if writer is None:
+            raise CheckpointError(f"{path} is not a state file this code reads (its name ends in {path.suffix!r})")
+        raise CheckpointError(
+            f"{run_dir} holds a checkpoint of python -m {writer} ({path.name}); resume it with that command"
+        )
+    return _read_checked(path, manifest.state_sha256, "the state file"), manifest
+
+
 def load_checkpoint(run_dir: Path, map_location: str | torch.device = "cpu") -> tuple[Checkpoint, Manifest]:
     """The state file and manifest of a run folder, hashes checked (chunks are checked as
     ``load_chunk`` reads them)."""
     import torch
 
-    manifest = load_manifest(run_dir)
+    data, manifest = read_state(run_dir, TRFP_STATE_SUFFIX)
     path = checkpoint_dir(run_dir) / manifest.state_file
-    data = _read_checked(path, manifest.state_sha256, "the state file")
     try:
         raw = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as exc:  # not a torch file
