@@ -7,8 +7,10 @@ One row per evaluation, namespaced columns (``eval/...``, ``losses/...``, ``perf
 from __future__ import annotations
 
 import csv
-import os
+import io
 from pathlib import Path
+
+from training.run.files import atomic_write_text
 
 METRICS_FILE = "metrics.csv"
 
@@ -59,12 +61,11 @@ def read_metrics(run_dir: Path) -> list[dict[str, str]]:
 def _write_rows(path: Path, rows: list[dict]) -> None:
     """Rewrite a metrics file atomically with every column any row has, in first-seen order."""
     fields = list(dict.fromkeys(k for row in rows for k in row))
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=fields, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=fields, restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, text.getvalue())
 
 
 def truncate_metrics(run_dir: Path, last_step: int) -> None:
@@ -80,24 +81,14 @@ class MetricsCSV:
     def __init__(self, run_dir: Path):
         self.path = run_dir / METRICS_FILE
         rows = read_metrics(run_dir)
-        self.fields = list(rows[0]) if rows else None
         if rows:
             with open(self.path, newline="") as handle:
                 on_disk = next(csv.reader(handle), [])
-            if on_disk != self.fields:  # legacy names: rewrite under today's
+            if on_disk != list(rows[0]):  # legacy names: rewrite under today's
                 _write_rows(self.path, rows)
 
     def write(self, row: dict) -> None:
-        """Append ``row`` and flush, so the file is complete after every evaluation."""
-        if self.fields is not None and not set(row) <= set(self.fields):
-            _write_rows(self.path, [*read_metrics(self.path.parent), row])  # a new column: rewrite with it
-            self.fields = list(read_metrics(self.path.parent)[0])
-            return
-        new_file = self.fields is None
-        if new_file:
-            self.fields = list(row.keys())
-        with open(self.path, "a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=self.fields, restval="")
-            if new_file:
-                writer.writeheader()
-            writer.writerow(row)
+        """Add ``row``. The file is rewritten whole (``training.run.files``: a temporary file,
+        fsync, rename), so it is complete after every evaluation, even across a crash; a
+        run has a few hundred rows at most, so the rewrite costs nothing next to an evaluation."""
+        _write_rows(self.path, [*read_metrics(self.path.parent), row])
