@@ -26,8 +26,9 @@ which also leaves the env in the state the run stopped in; the model, its counte
 observation come from the zip, the RNG states from beside them. On the same machine the
 resumed run takes the same steps and updates as an uninterrupted one; the resume says
 whether the replay reproduced the transitions bit for bit. The buffer holds SB3's scaled
-actions, recomputed from the recorded ones: exact for bounds of +-1 and +-3 (the MuJoCo
-tasks but Humanoid's +-0.4, InvertedPendulum, MultiGoal), within an ulp for others. The
+actions, recomputed from the recorded ones: SB3's own for bounds of +-1, +-2 and +-3
+(every MuJoCo task but the Humanoids, and MultiGoal); for the Humanoids' +-0.4 about 1%
+of them differ from SB3's by one float32 ulp. The
 final state is kept as a checkpoint as well, so ``--resume`` with a larger ``--steps``
 extends a run. Run folders of the older format (``checkpoints/step-N/`` with a pickled
 buffer) are refused, not read. Every file goes through ``training.run.files`` (a
