@@ -247,12 +247,12 @@ class EpisodeTap(gym.Wrapper):
         super().__init__(env)
         self.truncated, self.length = False, 0
 
-    def reset(self, **kwargs):
+    def reset(self, **kwargs) -> tuple:
         """Reset the env; a new episode starts."""
         self.length = 0
         return self.env.reset(**kwargs)
 
-    def step(self, action):
+    def step(self, action: np.ndarray) -> tuple:
         """Step the env, keeping its ``truncated`` and the episode's length."""
         result = self.env.step(action)
         self.truncated, self.length = bool(result[3]), self.length + 1
