@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -114,6 +115,18 @@ def test_resume_with_another_config_is_refused_and_changes_nothing(tiny_run):
 def test_existing_run_folder_needs_resume(tiny_run):
     proc = run_module("training.train", *TINY, "--out", str(tiny_run))
     assert proc.returncode == 2 and "pass --resume" in proc.stderr
+
+
+def test_resume_of_another_trainers_folder_is_one_line(tiny_run, tmp_path):
+    # A SAC baseline's folder (its config has the baseline's keys) handed to training.train.
+    sac = tmp_path / "sac"
+    shutil.copytree(tiny_run / "checkpoint", sac / "checkpoint")
+    (sac / "config.json").write_text(json.dumps({"algorithm": "sac", "env": "MultiGoal-v0"}))
+    proc = run_module("training.train", *TINY, "--out", str(sac), "--resume")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip() == (
+        f"error: {sac}/config.json is not a training.train run's config (unknown config keys: ['algorithm'])"
+    )
 
 
 def test_short_run_beats_a_random_policy_by_a_clear_margin(tmp_path):

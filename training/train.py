@@ -93,7 +93,10 @@ def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> bool:
         if (out / CONFIG_FILE).exists():
             raise UsageError(f"{out} has no checkpoint to resume yet; remove it to start over")
         return False  # nothing to resume: start the run
-    saved = load_config(out)
+    try:
+        saved = load_config(out)
+    except ValueError as exc:  # e.g. a SAC baseline's folder (training.baselines --resume continues it)
+        raise UsageError(f"{out}/{CONFIG_FILE} is not a training.train run's config ({exc})") from None
     diffs = config_differences(saved, config)
     if diffs:
         raise UsageError(f"{out} was run with another config; change back " + ", ".join(diffs))
