@@ -40,7 +40,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import numpy as np
@@ -382,6 +382,38 @@ def ort_compute_ms(model_dir: Path, model: str, body: dict, repeats: int = 200) 
     return (time.perf_counter() - started) / repeats * 1e3
 
 
+P50 = Callable[[], Awaitable[float]]  # one p50 measurement of a server, microseconds
+
+
+async def compute_split(policy, obs: np.ndarray, body: dict, service_p50: P50, echo_p50: P50) -> dict:
+    """Interleaved over 5 rounds: the service's p50 (``service_p50()``), the p50 of the ONNX
+    Runtime call inside those requests, the service's p50 with that call replaced by its
+    answer, and the echo's (``echo_p50()``); each the median of its rounds, microseconds."""
+    answer, computing = policy.act(obs, body["steps"], body["candidates"]), policy.act_with_noise
+    calls: list[float] = []
+
+    def timed(*args, **kwargs):
+        started = time.perf_counter()
+        result = computing(*args, **kwargs)
+        calls.append(time.perf_counter() - started)
+        return result
+
+    figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": [], "compute": []}
+    try:
+        for _ in range(5):
+            calls.clear()
+            policy.act_with_noise = timed
+            figures["service"].append(await service_p50())
+            figures["compute"].append(float(np.percentile(calls, 50) * 1e6))
+            policy.act_with_noise = lambda *_args, **_kw: answer
+            figures["service_no_compute"].append(await service_p50())
+            policy.act_with_noise = computing
+            figures["echo"].append(await echo_p50())
+    finally:
+        policy.act_with_noise = computing
+    return {name: float(np.median(values)) for name, values in figures.items()}
+
+
 def app_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
     """The ASGI apps called in process (no sockets, no uvicorn): p50 microseconds per /act
     of the service, of the service with its ONNX Runtime call replaced by that call's
@@ -435,26 +467,7 @@ def app_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict:
         async with service.router.lifespan_context(service):
             policy = service.state.core.registry.models[model]
             obs = np.asarray([body["observation"]], np.float32)
-            answer, computing = policy.act(obs, body["steps"], body["candidates"]), policy.act_with_noise
-            calls: list[float] = []
-
-            def timed(*args, **kwargs):
-                started = time.perf_counter()
-                result = computing(*args, **kwargs)
-                calls.append(time.perf_counter() - started)
-                return result
-
-            figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": [], "compute": []}
-            for _ in range(5):
-                calls.clear()
-                policy.act_with_noise = timed
-                figures["service"].append(await p50(service))
-                figures["compute"].append(float(np.percentile(calls, 50) * 1e6))
-                policy.act_with_noise = lambda *_args, **_kw: answer
-                figures["service_no_compute"].append(await p50(service))
-                policy.act_with_noise = computing
-                figures["echo"].append(await p50(echo_app))
-        return {name: float(np.median(values)) for name, values in figures.items()}
+            return await compute_split(policy, obs, body, lambda: p50(service), lambda: p50(echo_app))
 
     return asyncio.run(run())
 
@@ -516,26 +529,7 @@ def grpc_path_us(model_dir: Path, model: str, body: dict, requests: int) -> dict
             echo_infer = echo, oip.ModelInferRequest.FromString, oip.ModelInferResponse.SerializeToString
             policy = core.registry.models[model]
             obs = np.asarray([body["observation"]], np.float32)
-            answer, computing = policy.act(obs, body["steps"], body["candidates"]), policy.act_with_noise
-            calls: list[float] = []
-
-            def timed(*args, **kwargs):
-                started = time.perf_counter()
-                result = computing(*args, **kwargs)
-                calls.append(time.perf_counter() - started)
-                return result
-
-            figures: dict[str, list[float]] = {"service": [], "service_no_compute": [], "echo": [], "compute": []}
-            for _ in range(5):
-                calls.clear()
-                policy.act_with_noise = timed
-                figures["service"].append(await p50(*infer))
-                figures["compute"].append(float(np.percentile(calls, 50) * 1e6))
-                policy.act_with_noise = lambda *_args, **_kw: answer
-                figures["service_no_compute"].append(await p50(*infer))
-                policy.act_with_noise = computing
-                figures["echo"].append(await p50(*echo_infer))
-        return {name: float(np.median(values)) for name, values in figures.items()}
+            return await compute_split(policy, obs, body, lambda: p50(*infer), lambda: p50(*echo_infer))
 
     return asyncio.run(run())
 
