@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 from tests.conftest import run_module
 from tests.test_tools import _fake_run
 
@@ -95,3 +98,10 @@ def test_nothing_is_decided_on_part_of_the_grid_across_precisions_or_with_a_run_
     proc = run_module("tools.entropy_decision", *fp32, bf16[-1])
     assert proc.returncode == 2 and "a second run of MultiGoal-v0 tail/separate seed 2" in proc.stderr
     assert "Traceback" not in proc.stderr
+    copy = tmp_path / "copy" / Path(fp32[-1]).name  # a finished trial also kept in docs/runs: the same run
+    shutil.copytree(fp32[-1], copy)
+    alone, with_copy = (
+        run_module("tools.entropy_decision", *fp32),
+        run_module("tools.entropy_decision", *fp32, str(copy)),
+    )
+    assert with_copy.returncode == alone.returncode == 0 and with_copy.stdout == alone.stdout

@@ -70,6 +70,7 @@ def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) 
     """The grid {task: {arm or "sac": {seed: result}}}, each arm's precisions, what is missing."""
     grid: dict = defaultdict(lambda: defaultdict(dict))
     precisions: dict = defaultdict(set)
+    seen: dict = {}  # (env, arm, seed) -> the run's config and metrics, as bytes
     for run in runs:
         folder = run.parent if run.name == METRICS_FILE else run
         if not (folder / CONFIG_FILE).exists() or not (folder / METRICS_FILE).exists():
@@ -84,8 +85,14 @@ def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) 
                 grid[env]["sac"][seed] = returns
             continue
         arm = arm_of(config)
-        if seed in grid[env][arm]:
+        # A finished trial's copy (docs/runs/entropy beside its sweep folder) is the same run:
+        # counted once. Another run of the same arm and seed is an error.
+        content = ((folder / CONFIG_FILE).read_bytes(), (folder / METRICS_FILE).read_bytes())
+        if (env, arm, seed) in seen:
+            if seen[env, arm, seed] == content:
+                continue
             raise ValueError(f"{folder}: a second run of {env} {'/'.join(arm)} seed {seed} among the runs given")
+        seen[env, arm, seed] = content
         precisions[arm].add(config.get("precision", "fp32"))  # configs before the field ran fp32
         if env == MULTIGOAL:
             returns, visits = final_returns(folder, multigoal_step), goal_visits(folder, multigoal_step)
