@@ -232,3 +232,28 @@ def test_folders_are_swapped_in_one_atomic_step(tmp_path):
     (a / "which").write_text("a"), (b / "which").write_text("b")
     assert _exchange(a, b), "renameat2(RENAME_EXCHANGE) is missing here: a reader may see no folder"
     assert ((a / "which").read_text(), (b / "which").read_text()) == ("b", "a")
+
+
+def test_a_second_sigterm_while_stopping_does_not_kill_the_trainer_on_its_way_out():
+    # A stopping sweep signals a trial's trainer twice (its Ray task and the driver itself):
+    # the second signal, after the stop checkpoint, must not turn exit 143 into death by -15.
+    code = (
+        "import os, signal, sys\n"
+        "from training.run.stop import StopRequest\n"
+        "with StopRequest() as stop:\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "assert stop.signal == signal.SIGTERM\n"
+        "os.kill(os.getpid(), signal.SIGTERM)  # after the block: the process is on its way out\n"
+        "sys.exit(128 + stop.signal)\n"
+    )
+    proc = subprocess.run([PYTHON, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, proc.stderr
+
+
+def test_without_a_signal_the_previous_handlers_come_back():
+    from training.run.stop import StopRequest
+
+    before = signal.getsignal(signal.SIGTERM)
+    with StopRequest():
+        assert signal.getsignal(signal.SIGTERM) != before
+    assert signal.getsignal(signal.SIGTERM) == before

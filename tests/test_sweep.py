@@ -98,6 +98,49 @@ def test_sigterm_to_the_sweep_lets_the_running_trial_write_its_stop_checkpoint(t
     assert json.loads((trial / "trial.json").read_text())["status"] == "stopped"
 
 
+def test_a_trainer_stopped_by_a_signal_leaves_its_trial_stopped_not_failed():
+    from training.sweep import trial_outcome
+
+    assert trial_outcome(0) == "finished"
+    assert trial_outcome(128 + signal.SIGTERM) == trial_outcome(128 + signal.SIGINT) == "stopped"
+    assert trial_outcome(1) == trial_outcome(-signal.SIGKILL) == "failed"  # an error, or no checkpoint
+
+
+def test_the_stopping_sweep_signals_only_this_hosts_trainers_of_its_trials(tmp_path):
+    import socket
+
+    from training.sweep import TRIAL_FILE, signal_local_trainers
+
+    # Stand-ins for trainers: they exit 143 on SIGTERM; their command line names a folder.
+    code = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: sys.exit(143)); time.sleep(60)"
+    folders = [tmp_path / name for name in ("ours", "other-host", "reused-pid", "finished")]
+    procs = []
+    for folder in folders:
+        folder.mkdir()
+        named = folder if folder.name != "reused-pid" else tmp_path / "someone-else"
+        procs.append(subprocess.Popen([PYTHON, "-c", code, "--out", str(named)]))
+    host = socket.gethostname()
+    records = [
+        {"status": "running", "host": host, "pid": procs[0].pid},
+        {"status": "running", "host": host + "-elsewhere", "pid": procs[1].pid},
+        {"status": "running", "host": host, "pid": procs[2].pid},  # pid of a process not this trial's
+        {"status": "finished", "host": host, "pid": procs[3].pid},
+    ]
+    for folder, record in zip(folders, records):
+        (folder / TRIAL_FILE).write_text(json.dumps(record))
+    (tmp_path / "no-record").mkdir()
+    time.sleep(0.5)  # the handlers are installed
+    try:
+        assert signal_local_trainers([*folders, tmp_path / "no-record"]) == [procs[0].pid]
+        assert procs[0].wait(timeout=30) == 143
+        time.sleep(0.5)
+        assert [proc.poll() for proc in procs[1:]] == [None, None, None]
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
 def test_a_fresh_sweep_folder_runs_its_sac_trials_too(tmp_path):
     # The sweep writes trial.json and log.txt into a trial's folder before the trainer starts:
     # the SAC baseline must start there as training.train does, and keep those files.

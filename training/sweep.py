@@ -34,6 +34,7 @@ import dataclasses
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -215,15 +216,15 @@ def run_trial(trial: Trial, repo: str) -> dict:
     """Run one trial to the end (resuming it); returns its status and last log lines.
 
     Cancelled by the sweep (``ray.cancel`` raises KeyboardInterrupt here), it sends the
-    trainer SIGTERM and waits for its stop checkpoint before returning: the trial is
-    ``stopped`` and the next run of the sweep resumes it where it stopped.
+    trainer SIGTERM and waits for its stop checkpoint before returning. A trainer that
+    exits on SIGTERM or SIGINT, from here or from anyone else, leaves the trial
+    ``stopped``: the next run of the sweep resumes it where it stopped.
     """
     folder = Path(trial.folder)
     folder.mkdir(parents=True, exist_ok=True)
     record = dataclasses.asdict(trial)
     atomic_write_text(folder / TRIAL_FILE, json.dumps(record | {"status": "running"}, indent=2))
     env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": repo}
-    stopped = False
     with open(folder / LOG_FILE, "ab") as log:
         proc = subprocess.Popen(
             [sys.executable, *trial.command()],
@@ -233,11 +234,13 @@ def run_trial(trial: Trial, repo: str) -> dict:
             stderr=log,
             preexec_fn=_trial_process_setup,
         )
+        # Where the trainer runs, so a stopping sweep on this host can signal it directly.
+        running = record | {"status": "running", "host": socket.gethostname(), "pid": proc.pid}
+        atomic_write_text(folder / TRIAL_FILE, json.dumps(running, indent=2))
         try:
             while proc.poll() is None:  # a blocking wait() would not see the cancellation
                 time.sleep(0.5)
         except KeyboardInterrupt:
-            stopped = True
             proc.send_signal(signal.SIGTERM)
             try:
                 proc.wait(timeout=STOP_TIMEOUT_S)
@@ -245,20 +248,74 @@ def run_trial(trial: Trial, repo: str) -> dict:
                 proc.kill()
                 proc.wait()
     tail = (folder / LOG_FILE).read_text(errors="replace").splitlines()[-5:]
-    status = "finished" if proc.returncode == 0 and not stopped else "stopped" if stopped else "failed"
+    status = trial_outcome(proc.returncode)
     done = record | {"status": status, "returncode": proc.returncode}
     atomic_write_text(folder / TRIAL_FILE, json.dumps(done, indent=2))
     return {"name": trial.name, "status": status, "returncode": proc.returncode, "tail": tail}
 
 
-def stop_trials(pending: list) -> None:
-    """Cancel the sweep's tasks and wait until the running ones have checkpointed: Ray's
-    shutdown alone would kill the trainers before they write their stop checkpoints."""
+# A trainer stopped by a signal checkpoints and exits with 128 + that signal (StopRequest).
+STOP_EXIT_CODES = {128 + signal.SIGTERM, 128 + signal.SIGINT}
+
+
+def trial_outcome(returncode: int) -> str:
+    """A trial's status from its trainer's exit code: finished, stopped (it checkpointed on a
+    signal and resumes), or failed (an error, or killed before it could checkpoint)."""
+    if returncode == 0:
+        return "finished"
+    return "stopped" if returncode in STOP_EXIT_CODES else "failed"
+
+
+def signal_local_trainers(folders: list[Path]) -> list[int]:
+    """SIGTERM the trainers of these trials that run on this host; returns their pids.
+
+    The sweep's stop does not rely on Ray's cancellation alone reaching a task: the trainer
+    named in a running trial's ``trial.json`` is signalled directly, if its command line
+    still names the trial's folder (so a reused pid is left alone). A second SIGTERM after
+    the task's own is harmless: the trainer stops once, at its next step.
+    """
+    host, signalled = socket.gethostname(), []
+    for folder in folders:
+        try:
+            record = json.loads((folder / TRIAL_FILE).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        pid = record.get("pid")
+        if record.get("status") != "running" or record.get("host") != host or not isinstance(pid, int):
+            continue
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            if os.fsencode(str(folder)) not in cmdline:
+                continue
+            os.kill(pid, signal.SIGTERM)
+        except (OSError, ValueError):  # gone already, or no /proc here
+            continue
+        signalled.append(pid)
+    return signalled
+
+
+def stop_trials(pending: dict) -> None:
+    """Cancel the sweep's tasks, SIGTERM the trainers running here, and wait until the
+    running trials have checkpointed: Ray's shutdown alone would kill the trainers first."""
     import ray
 
-    for ref in pending:
+    refs = list(pending)
+    for ref in refs:
         ray.cancel(ref)  # not force: a running task gets KeyboardInterrupt (run_trial)
-    ray.wait(pending, num_returns=len(pending), timeout=STOP_TIMEOUT_S)
+    signalled = signal_local_trainers([Path(trial.folder) for trial in pending.values()])
+    deadline = time.monotonic() + STOP_TIMEOUT_S
+    ray.wait(refs, num_returns=len(refs), timeout=STOP_TIMEOUT_S)
+    while signalled and time.monotonic() < deadline:  # in case Ray answered before they exited
+        signalled = [pid for pid in signalled if _alive(pid)]
+        time.sleep(0.5)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        return False
+    return True
 
 
 def progress_line(trial: Trial) -> str:
@@ -328,7 +385,7 @@ def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float, cpus:
     except KeyboardInterrupt:
         print("stopping: the running trials write their checkpoints", file=sys.stderr, flush=True)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the wait short
-        stop_trials(list(pending))
+        stop_trials(pending)
         raise
     finally:
         ray.shutdown()

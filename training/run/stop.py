@@ -23,6 +23,11 @@ class StopRequest:
     def __exit__(self, *_exc) -> None:
         for s, handler in self._previous.items():
             signal.signal(s, handler)
+        if self.signal:
+            # The process is on its way out with its checkpoint written: a repeated SIGTERM
+            # (a stopping sweep and its task both send one) must not kill it with -15 while
+            # the interpreter shuts down, which resets Python's own handlers to the default.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     def _request(self, signum, _frame) -> None:
         self.signal = signum
