@@ -76,8 +76,12 @@ def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir)
         "gRPC ModelInfer ",
         "grpc.aio echo ",
         "grpc.aio echo + pause ",
+        "FastAPI echo + model call ",
+        "grpc.aio echo + model call ",
         "in-process policy.act ",
         "p50 beyond the echo and the in-process call: HTTP ",
+        "the model call inside the echoes: HTTP ",
+        "p50 beyond the echo that makes the model call: HTTP ",
         "a pause of the call's p50 costs the echoes beyond itself: HTTP ",
         "ASGI apps in process",
         "inside the service's ASGI requests",
@@ -97,14 +101,18 @@ def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir)
     assert "servers on CPU" in proc.stderr or "not pinned" in proc.stderr, proc.stderr
     figures = json.loads(proc.stdout)
     assert figures["cpu"]["model"] and figures["cpu"]["cpus"] >= 1 and isinstance(figures["cpu"]["flags"], list)
-    single = ("http", "http_echo", "http_echo_paused", "grpc", "grpc_echo", "grpc_echo_paused", "in_process")
+    single = ("http", "http_echo", "http_echo_paused", "http_echo_model", "grpc", "grpc_echo", "grpc_echo_paused")
+    single += ("grpc_echo_model", "in_process")
     assert {figures[case]["requests"] for case in single} == {20}, figures
     # the in-process calls run in the same alternating blocks as the served batches
     batches = [f"{prefix}_batch" for prefix, *_ in BATCH_CASES] + ["in_process_batch", "in_process_seeded_batch"]
     assert len({figures[case]["requests"] for case in batches}) == 1, batches
     assert figures["pause_us"] >= 1
-    for key in ("http_overhead_us", "grpc_overhead_us", "http_pause_cost_us", "grpc_pause_cost_us"):
-        assert math.isfinite(figures[key]), key
+    for transport in ("http", "grpc"):
+        for key in ("overhead_us", "pause_cost_us", "beyond_model_echo_us"):
+            assert math.isfinite(figures[f"{transport}_{key}"]), (transport, key)
+        # the echo's model call is real work: it takes time, and the echo answers as before
+        assert figures[f"{transport}_model_call_in_echo_us"] > 0, transport
     for prefix, *_ in BATCH_CASES:
         assert figures[f"{prefix}_batch_ratio"] > 0 and math.isfinite(figures[f"{prefix}_batch_overhead_us"]), prefix
     assert figures["in_process_obs_per_s"] > 0 and figures["in_process_seeded_obs_per_s"] > 0
@@ -115,6 +123,42 @@ def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir)
         app = figures[path]
         assert 0 < app["echo"] and 0 < app["service_no_compute"] < app["service"] * 2, (path, app)
         assert 0 < app["compute"] < app["service"], (path, app)  # the ONNX call is timed inside the request
+
+
+def test_the_echoes_make_the_request_s_model_call_when_asked(model_dir, monkeypatch):
+    import asyncio
+
+    from fastapi.testclient import TestClient
+
+    import tools.serve_bench as bench
+    from protocol import oip
+
+    calls = []
+    monkeypatch.setattr(bench, "_call_model", lambda *args: calls.append(args))
+    monkeypatch.setattr(bench, "ECHO_MODEL_DIR", str(model_dir))
+    body = {"model": "MultiGoal-v0", "observation": [0.5, -0.5], "steps": 2, "candidates": 3, "seed": 7}
+    with TestClient(bench.echo_app) as client:
+        plain = client.post("/act", json=body).json()
+        called = client.post("/act", json=body, params={"call_model": "true"}).json()
+    assert plain == called and calls == [(str(model_dir), "MultiGoal-v0", [[0.5, -0.5]], 2, 3, 7)]
+
+    calls.clear()
+    infer = bench.grpc_echo_infer(2, str(model_dir))
+    plain = asyncio.run(infer(oip.ModelInferRequest.FromString(bench.infer_bytes(body)), None))
+    called = asyncio.run(infer(oip.ModelInferRequest.FromString(bench.infer_bytes(body, call_model=True)), None))
+    assert plain == called and len(calls) == 1
+    ((folder, model, rows, steps, candidates, seed),) = calls
+    assert (folder, model, rows.tolist(), steps, candidates, seed) == (
+        str(model_dir),
+        "MultiGoal-v0",
+        [[0.5, -0.5]],
+        2,
+        3,
+        7,
+    )
+    # and the real call runs on the shipped model
+    monkeypatch.undo()
+    bench._call_model(str(model_dir), "MultiGoal-v0", [[0.5, -0.5]], 2, 3, 7)
 
 
 def test_throughput_bench_and_update_profile_print_their_figures():

@@ -18,7 +18,10 @@ names the CPU it ran on: the service's p50 (K=1, N=4, one client) beyond a bare 
 echo and a bare ``grpc.aio`` echo servicer of the same message and beyond the same
 ``OnnxPolicy.act`` call made in process (its noise drawn), in microseconds; the echoes
 also answer after holding their event loop for that call's p50 ("echo + pause"), which
-tells what a pause of the compute's length costs each transport by itself. Then seeded
+tells what a pause of the compute's length costs each transport by itself, and after
+making that same ``OnnxPolicy.act`` call ("echo + model call"), which tells what the call
+costs inside a bare server of each transport: the service's p50 beyond that echo is the
+cost of its own code, apart from how the model call behaves between requests. Then seeded
 (``seed=0``) and unseeded 256 x 4 batches on ``/act/raw`` and gRPC raw contents against
 the in-process call with the same noise (seeded or not): observations/s and the p50
 beyond the call. Each group is driven in alternating blocks (``interleaved``), the
@@ -33,6 +36,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -81,6 +85,25 @@ class EchoResponse(BaseModel):
 
 
 ECHO_ACT_DIM = int(os.environ.get("TRFP_ECHO_ACT_DIM", "6"))
+ECHO_MODEL_DIR = os.environ.get("TRFP_MODEL_DIR", str(SHIPPED_MODELS))
+
+
+@functools.lru_cache(maxsize=8)
+def default_policy(model_dir: str, model: str):
+    """A model with the service's default thread settings (1 intra-op thread for small
+    calls, 2 for large ones), loaded once per process."""
+    from model_format.runtime import OnnxPolicy
+    from service.settings import Settings
+
+    defaults = Settings.model_fields
+    return OnnxPolicy(Path(model_dir) / model, defaults["ort_threads"].default, defaults["ort_wide_threads"].default)
+
+
+def _call_model(
+    model_dir: str, model: str, rows: list | np.ndarray, steps: int, candidates: int, seed: int | None
+) -> None:
+    """The request's ``OnnxPolicy.act`` call, made inside an echo (its answer is dropped)."""
+    default_policy(model_dir, model).act(np.asarray(rows, np.float32), steps, candidates, seed=seed)
 
 
 def hold(pause_us: int) -> None:
@@ -92,11 +115,15 @@ def hold(pause_us: int) -> None:
 
 
 @echo_app.post("/act", response_model=EchoResponse, response_model_exclude_none=True)
-async def echo(body: EchoRequest, pause_us: int = 0) -> EchoResponse:
+async def echo(body: EchoRequest, pause_us: int = 0, call_model: bool = False) -> EchoResponse:
     """Echo: actions are the first act_dim observation values (async: no thread-pool hop,
-    the fastest a FastAPI endpoint answers); ``?pause_us=`` holds the loop that long first."""
+    the fastest a FastAPI endpoint answers); ``?pause_us=`` holds the loop that long first,
+    ``?call_model=true`` makes the request's model call first."""
     if pause_us:
         hold(pause_us)
+    if call_model:
+        rows = body.observations or [body.observation or []]
+        _call_model(ECHO_MODEL_DIR, body.model or "", rows, body.steps or 1, body.candidates or 1, body.seed)
     common = dict(
         model=body.model or "echo", steps=body.steps or 1, candidates=body.candidates or 1, deterministic=True
     )
@@ -110,16 +137,22 @@ async def echo(body: EchoRequest, pause_us: int = 0) -> EchoResponse:
 # ModelInferResponse of the service's shape (actions: the first act_dim observation values).
 
 
-def grpc_echo_infer(act_dim: int) -> Callable:
+def grpc_echo_infer(act_dim: int, model_dir: str = ECHO_MODEL_DIR) -> Callable:
     """The echo's ModelInfer: actions are the first act_dim observation values; an int64
-    parameter ``pause_us`` holds the loop that long first."""
+    parameter ``pause_us`` holds the loop that long first, a bool ``call_model`` makes the
+    request's model call (its ``steps``, ``candidates`` and ``seed`` parameters) first."""
     from protocol import oip
 
     async def infer(request, _context):
-        if "pause_us" in request.parameters:
-            hold(request.parameters["pause_us"].int64_param)
+        params = request.parameters
+        if "pause_us" in params:
+            hold(params["pause_us"].int64_param)
         rows = np.frombuffer(request.raw_input_contents[0], "<f4").reshape(list(request.inputs[0].shape))
         rows = rows.reshape(-1, rows.shape[-1])
+        if params["call_model"].bool_param if "call_model" in params else False:
+            seed = params["seed"].int64_param if "seed" in params else None
+            steps, candidates = params["steps"].int64_param, params["candidates"].int64_param
+            _call_model(model_dir, request.model_name, rows, steps, candidates, seed)
         actions = np.ascontiguousarray(rows[:, :act_dim])
         reply = oip.ModelInferResponse(model_name=request.model_name, model_version="1", id=request.id)
         for key in ("steps", "candidates", "nfe"):
@@ -132,12 +165,12 @@ def grpc_echo_infer(act_dim: int) -> Callable:
     return infer
 
 
-async def _grpc_echo(port: int, act_dim: int) -> None:
+async def _grpc_echo(port: int, act_dim: int, model_dir: str) -> None:
     import grpc
 
     from protocol import SERVICE_NAME, oip
 
-    infer = grpc_echo_infer(act_dim)
+    infer = grpc_echo_infer(act_dim, model_dir)
 
     async def live(_request, _context):
         return oip.ServerLiveResponse(live=True)
@@ -225,10 +258,10 @@ class Server:
 class GrpcEcho:
     """The bare ``grpc.aio`` echo servicer in a process of its own (``self.target``)."""
 
-    def __init__(self, act_dim: int):
+    def __init__(self, act_dim: int, model_dir: Path = SHIPPED_MODELS):
         self.target = f"127.0.0.1:{_free_port()}"
         cmd = [sys.executable, "-m", "tools.serve_bench", "--grpc-echo", self.target.split(":")[1]]
-        cmd += ["--echo-act-dim", str(act_dim)]
+        cmd += ["--echo-act-dim", str(act_dim), "--model-dir", str(model_dir)]
         self.proc = _popen(cmd)
 
     def __enter__(self) -> GrpcEcho:
@@ -243,9 +276,9 @@ class GrpcEcho:
         self.proc.wait(timeout=20)
 
 
-def infer_bytes(body: dict, pause_us: int = 0) -> bytes:
+def infer_bytes(body: dict, pause_us: int = 0, call_model: bool = False) -> bytes:
     """The ModelInferRequest of an ``/act`` body, serialized once (raw float32 input; the
-    seed too when the body has one; ``pause_us`` for the echo)."""
+    seed too when the body has one; ``pause_us`` and ``call_model`` for the echo)."""
     from protocol import oip
 
     rows = np.asarray(body.get("observations") or [body["observation"]], "<f4")
@@ -256,6 +289,8 @@ def infer_bytes(body: dict, pause_us: int = 0) -> bytes:
             request.parameters[key].int64_param = body[key]
     if pause_us:
         request.parameters["pause_us"].int64_param = pause_us
+    if call_model:
+        request.parameters["call_model"].bool_param = True
     return request.SerializeToString()
 
 
@@ -297,21 +332,25 @@ def interleaved(senders: dict[str, Callable[[], object]], requests: int, rounds:
     return {name: _summary(latencies[name], walls[name]) for name in senders}
 
 
-def http_sender(client, body: dict, raw: bool = False, pause_us: int = 0) -> Callable[[], object]:
+def http_sender(
+    client, body: dict, raw: bool = False, pause_us: int = 0, call_model: bool = False
+) -> Callable[[], object]:
     """One ``/act`` (or ``/act/raw``) request over a keep-alive ``httpx.Client``
-    (``pause_us``: the echo's query parameter)."""
+    (``pause_us``, ``call_model``: the echo's query parameters)."""
     path, params, payload, headers = encode(body, raw)
     if pause_us:
         params = params | {"pause_us": pause_us}
+    if call_model:
+        params = params | {"call_model": "true"}
     return lambda: client.post(path, content=payload, headers=headers, params=params).raise_for_status()
 
 
-def grpc_sender(channel, body: dict, pause_us: int = 0) -> Callable[[], object]:
+def grpc_sender(channel, body: dict, pause_us: int = 0, call_model: bool = False) -> Callable[[], object]:
     """One ModelInfer over a channel, from pre-serialized bytes (the client's own encoding
     is the same for every server, so it is left out)."""
     from protocol import method_path
 
-    infer, payload = channel.unary_unary(method_path("ModelInfer")), infer_bytes(body, pause_us)
+    infer, payload = channel.unary_unary(method_path("ModelInfer")), infer_bytes(body, pause_us, call_model)
     return lambda: infer(payload, timeout=30)
 
 
@@ -359,13 +398,8 @@ def _summary(latencies: list[float], wall: float) -> dict:
 
 def in_process_sender(model_dir: Path, model: str, body: dict) -> Callable[[], object]:
     """The request's ``OnnxPolicy.act`` call made in process, its noise drawn as the service
-    draws it (seeded when the body has a seed), with the service's default thread settings
-    (1 intra-op thread for small calls, 2 for large ones)."""
-    from model_format.runtime import OnnxPolicy
-    from service.settings import Settings
-
-    defaults = Settings.model_fields
-    policy = OnnxPolicy(model_dir / model, defaults["ort_threads"].default, defaults["ort_wide_threads"].default)
+    draws it (seeded when the body has a seed), with the service's default thread settings."""
+    policy = default_policy(str(model_dir), model)
     rows = body.get("observations") or [body["observation"]]
     obs = np.asarray(rows, np.float32)
     return lambda: policy.act(obs, body["steps"], body["candidates"], seed=body.get("seed"))
@@ -603,7 +637,7 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
     with contextlib.ExitStack() as stack:
         service = stack.enter_context(Server("service.app:app", env, grpc=True))
         echo = stack.enter_context(Server("tools.serve_bench:echo_app", env))
-        grpc_echo = stack.enter_context(GrpcEcho(card.act_dim))
+        grpc_echo = stack.enter_context(GrpcEcho(card.act_dim, model_dir))
         to_service = stack.enter_context(httpx.Client(base_url=service.url, timeout=30))
         to_echo = stack.enter_context(httpx.Client(base_url=echo.url, timeout=30))
         channel = stack.enter_context(grpc.insecure_channel(service.target))
@@ -612,9 +646,11 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
             "http": http_sender(to_service, one),
             "http_echo": http_sender(to_echo, one),
             "http_echo_paused": http_sender(to_echo, one, pause_us=pause_us),
+            "http_echo_model": http_sender(to_echo, one, call_model=True),
             "grpc": grpc_sender(channel, one),
             "grpc_echo": grpc_sender(echo_channel, one),
             "grpc_echo_paused": grpc_sender(echo_channel, one, pause_us=pause_us),
+            "grpc_echo_model": grpc_sender(echo_channel, one, call_model=True),
             "in_process": in_process,
         }
         out.update(interleaved(senders, requests))
@@ -636,6 +672,10 @@ def overhead(model_dir: Path, model: str, card, requests: int, env: dict[str, st
         echo_ms = out[f"{transport}_echo"]["p50_ms"]
         out[f"{transport}_overhead_us"] = (out[transport]["p50_ms"] - echo_ms - compute_ms) * 1e3
         out[f"{transport}_pause_cost_us"] = (out[f"{transport}_echo_paused"]["p50_ms"] - echo_ms) * 1e3 - pause_us
+        # The model call inside a bare server, against the same call in a hot loop here.
+        model_echo_ms = out[f"{transport}_echo_model"]["p50_ms"]
+        out[f"{transport}_model_call_in_echo_us"] = (model_echo_ms - echo_ms) * 1e3
+        out[f"{transport}_beyond_model_echo_us"] = (out[transport]["p50_ms"] - model_echo_ms) * 1e3
         out[f"{transport}_p50_ratio"] = out[transport]["p50_ms"] / echo_ms
     out["grpc_vs_http_p50"] = out["grpc"]["p50_ms"] / out["http"]["p50_ms"]
     for seed in ("", "seeded_"):
@@ -664,7 +704,8 @@ def print_overhead(out: dict) -> None:
     pause = f"+ pause {out['pause_us']} us"
     cases = (("http", "HTTP /act"), ("http_echo", "FastAPI echo"), ("http_echo_paused", f"FastAPI echo {pause}"),
              ("grpc", "gRPC ModelInfer"), ("grpc_echo", "grpc.aio echo"),
-             ("grpc_echo_paused", f"grpc.aio echo {pause}"), ("in_process", "in-process policy.act"))  # fmt: skip
+             ("grpc_echo_paused", f"grpc.aio echo {pause}"), ("http_echo_model", "FastAPI echo + model call"),
+             ("grpc_echo_model", "grpc.aio echo + model call"), ("in_process", "in-process policy.act"))  # fmt: skip
     for key, label in cases:
         print(f"  K=1 N=4  {label:28} p50 {out[key]['p50_ms']:.3f} ms  p99 {out[key]['p99_ms']:.3f} ms")
     print(
@@ -674,6 +715,15 @@ def print_overhead(out: dict) -> None:
     print(
         f"  K=1 N=4  a pause of the call's p50 costs the echoes beyond itself: "
         f"HTTP {out['http_pause_cost_us']:.0f} us, gRPC {out['grpc_pause_cost_us']:.0f} us"
+    )
+    print(
+        f"  K=1 N=4  the model call inside the echoes: HTTP {out['http_model_call_in_echo_us']:.0f} us, "
+        f"gRPC {out['grpc_model_call_in_echo_us']:.0f} us "
+        f"(in a loop in process: {out['in_process']['p50_ms'] * 1e3:.0f} us)"
+    )
+    print(
+        f"  K=1 N=4  p50 beyond the echo that makes the model call: HTTP {out['http_beyond_model_echo_us']:.0f} us, "
+        f"gRPC {out['grpc_beyond_model_echo_us']:.0f} us"
     )
     print(
         f"  K=1 N=4  p50 / echo p50: HTTP {out['http_p50_ratio']:.2f}x, gRPC {out['grpc_p50_ratio']:.2f}x; "
@@ -727,7 +777,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--echo-act-dim", type=int, default=6, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.grpc_echo is not None:  # the helper process of GrpcEcho
-        asyncio.run(_grpc_echo(args.grpc_echo, args.echo_act_dim))
+        asyncio.run(_grpc_echo(args.grpc_echo, args.echo_act_dim, str(args.model_dir)))
         return 0
 
     from model_format import read_card
