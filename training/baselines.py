@@ -283,16 +283,8 @@ class SACRun:
         self.env, self.eval_env = make_env(config.env, seed=config.seed), make_env(config.env)
         self.obs_dim, self.act_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.time_limit = self.env.spec.max_episode_steps if self.env.spec else None
-        self.manifest = Manifest(
-            env_id=config.env,
-            obs_dim=self.obs_dim,
-            act_dim=self.act_dim,
-            step=0,
-            state_file="",
-            state_sha256="",
-            first_reset_seed=config.seed,  # SAC(seed=...) seeds the VecEnv's first reset with it
-            chunks=[],
-        )
+        # SAC(seed=...) seeds the VecEnv's first reset with the run's seed.
+        self.manifest = Manifest.fresh(config.env, self.obs_dim, self.act_dim, first_reset_seed=config.seed)
         self.action_log = ActionLog(start=0)
         self.episode_length = 0  # steps of the episode in progress (see record_step)
         self.model: SAC | None = None

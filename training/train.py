@@ -139,16 +139,7 @@ class TrainingRun:
         self.step, self.wall_offset, self.episodes, self.last_eval = 0, 0.0, 0, {}
         self.updates, self.latest, self.best = 0, {}, None
         self.recent_returns: collections.deque[float] = collections.deque(maxlen=10)
-        self.manifest = Manifest(
-            env_id=config.env,
-            obs_dim=self.obs_dim,
-            act_dim=self.act_dim,
-            step=0,
-            state_file="",
-            state_sha256="",
-            first_reset_seed=config.seed,
-            chunks=[],
-        )
+        self.manifest = Manifest.fresh(config.env, self.obs_dim, self.act_dim, first_reset_seed=config.seed)
         self.action_log = ActionLog(start=0)
 
     def restore(self) -> None:

@@ -237,6 +237,12 @@ class Manifest:
     resumes: list[dict] = field(default_factory=list)  # one record per resume: step, reproduced, ...
     format: int = CHECKPOINT_FORMAT
 
+    @classmethod
+    def fresh(cls, env_id: str, obs_dim: int, act_dim: int, first_reset_seed: int) -> Manifest:
+        """The manifest of a run at step 0: no state file and no chunk yet."""
+        return cls(env_id, obs_dim, act_dim, step=0, state_file="", state_sha256="",
+                   first_reset_seed=first_reset_seed, chunks=[])  # fmt: skip
+
     def to_json(self) -> str:
         """The file's text."""
         return json.dumps(dataclasses.asdict(self), indent=2) + "\n"
