@@ -16,7 +16,7 @@ import pytest
 
 from clients.remote import GrpcPolicy, HttpPolicy, RemotePolicyError, remote_policy
 from clients.rollout import make_vector_env, run_episodes, run_vector_episodes
-from tests.conftest import REPO, SERVED_MODEL, free_port, serve
+from tests.conftest import REPO, SERVED_MODEL, free_port, run_module, serve
 
 SHIPPED = REPO / "models"
 EVAL = [sys.executable, str(REPO / "clients" / "eval.py")]
@@ -278,6 +278,14 @@ def test_record_video_writes_an_mp4(server, tmp_path):
     assert proc.returncode == 0, proc.stderr
     (video,) = json.loads(proc.stdout)["videos"]
     assert Path(video).stat().st_size > 1000
+    # and the README's GIF is made from such a video
+    from PIL import Image
+
+    gif = tmp_path / "episode.gif"
+    made = run_module("tools.episode_gif", video, "--out", str(gif), "--seconds", "1", "--fps", "10", "--width", "64")
+    assert made.returncode == 0 and "wrote" in made.stdout, made.stderr
+    with Image.open(gif) as image:
+        assert image.width == 64 and 1 <= image.n_frames <= 10 and image.info["loop"] == 0
 
 
 def test_clients_import_no_torch_and_no_onnxruntime():

@@ -303,3 +303,33 @@ def test_residual_profile_gives_each_field_at_the_prefix_times(separate_run, tin
         assert (ode == sde).all() if kind == "shared" else (ode != sde).all(), (kind, ode, sde)
     bad = run_module("tools.residual_profile", str(REPO / "models" / "MultiGoal-v0"))
     assert bad.returncode == 2 and "is not a run folder" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_episode_gif_writes_the_first_seconds_scaled_and_refuses_bad_input(tmp_path):
+    from moviepy import ImageSequenceClip
+    from PIL import Image
+
+    video = tmp_path / "episode.mp4"
+    frames = [np.full((48, 64, 3), 8 * i, np.uint8) for i in range(30)]  # 3 s at 10 fps
+    ImageSequenceClip(frames, fps=10).write_videofile(str(video), logger=None)
+    gif = tmp_path / "episode.gif"
+    proc = run_module(
+        "tools.episode_gif", str(video), "--out", str(gif), "--seconds", "2", "--fps", "5", "--width", "32"
+    )
+    assert proc.returncode == 0 and "10 frames at 5 fps" in proc.stdout, proc.stderr
+    with Image.open(gif) as image:
+        assert (image.size, image.n_frames, image.info["duration"]) == ((32, 24), 10, 200)
+        image.seek(9)
+        assert np.asarray(image.convert("RGB")).mean() > np.asarray(Image.open(gif).convert("RGB")).mean()
+
+    (tmp_path / "notes.mp4").write_text("not a video")
+    for args, words in (
+        ([str(tmp_path / "notes.mp4"), "--out", str(tmp_path / "x.gif")], "not a readable video"),
+        ([str(tmp_path / "none.mp4"), "--out", str(tmp_path / "x.gif")], "no such video file"),
+        ([str(video), "--out", str(tmp_path / "no" / "x.gif")], "does not exist"),
+        ([str(video), "--out", str(tmp_path / "x.gif"), "--fps", "0"], "--fps at least 1"),
+    ):
+        proc = run_module("tools.episode_gif", *args)
+        assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "x.gif").exists() and gif.stat().st_size > 0
