@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import signal
@@ -80,7 +81,12 @@ def test_sigterm_to_the_sweep_lets_the_running_trial_write_its_stop_checkpoint(t
     sweep, storage = tmp_path / "long.toml", tmp_path / "storage"
     sweep.write_text(long_sweep.split("[variants.separate]")[0])
     args = ["-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1", "--cpus", "1"]
-    driver = subprocess.Popen([PYTHON, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Started as a script's background job (`nohup python -m training.sweep ... &`): SIGINT
+    # ignored, which Ray's workers inherit, so Ray's cancellation alone would not stop the trial.
+    no_sigint = functools.partial(signal.signal, signal.SIGINT, signal.SIG_IGN)
+    driver = subprocess.Popen(
+        [PYTHON, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=no_sigint
+    )
     log = storage / "MultiGoal-v0-shared-s0" / "log.txt"
     deadline = time.time() + 240
     while (

@@ -30,6 +30,7 @@ a failed trial is reported with its last log lines and does not stop the others.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -220,6 +221,11 @@ def run_trial(trial: Trial, repo: str) -> dict:
     exits on SIGTERM or SIGINT, from here or from anyone else, leaves the trial
     ``stopped``: the next run of the sweep resumes it where it stopped.
     """
+    # Ray cancels a running task by simulating SIGINT, which does nothing where SIGINT is
+    # ignored: a sweep started as a background job of a script (`nohup ... &`) passes that
+    # on to Ray's workers. Here the cancellation always becomes a KeyboardInterrupt.
+    with contextlib.suppress(ValueError):  # not the main thread: then Ray handles it
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     folder = Path(trial.folder)
     folder.mkdir(parents=True, exist_ok=True)
     record = dataclasses.asdict(trial)
