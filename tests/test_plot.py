@@ -59,3 +59,33 @@ def test_plot_diagnostics_tabulates_every_evaluation_from_the_log(tiny_run):
     assert len(diagnostics_table([tiny_run], every).splitlines()) == 2 + 1
     bad = run_module("training.plot", str(tiny_run), "--diagnostics", "--every", "-5")
     assert bad.returncode == 2 and "--every must be 0 or more" in bad.stderr
+
+
+def test_plot_evaluations_lists_every_evaluation_of_each_seed(tiny_run, tmp_path):
+    import csv
+
+    rows = read_metrics(tiny_run)
+    for seed in (0, 1):
+        run = tmp_path / f"run-s{seed}"
+        run.mkdir()
+        config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
+        (run / "config.json").write_text(json.dumps(config))
+        kept = rows if seed == 0 else rows[:1]  # seed 1 has logged its first evaluation only
+        kept = [r | {"eval/one_step_full_length": "0.25"} for r in kept]
+        with open(run / "metrics.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(kept[0]))
+            writer.writeheader()
+            writer.writerows(kept)
+    proc = run_module("training.plot", str(tmp_path / "run-s0"), str(tmp_path / "run-s1"), "--evaluations", check=True)
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "| env steps | seed 0 standard | seed 0 one-step | seed 1 standard | seed 1 one-step |"
+    assert len(lines) == 2 + len(rows)
+    for line, row in zip(lines[2:], rows):
+        standard = f"{float(row['eval/standard_return_mean']):.1f} +- {float(row['eval/standard_return_std']):.1f}"
+        standard += f" ({100 * float(row['eval/standard_full_length']):.0f}%)"  # the trainer logs it
+        one_step = f"{float(row['eval/one_step_return_mean']):.1f} +- {float(row['eval/one_step_return_std']):.1f}"
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[:3] == [f"{int(row['step']):,}", standard, f"{one_step} (25%)"], line
+        assert cells[3:] == ([standard, f"{one_step} (25%)"] if row is rows[0] else ["-", "-"]), line
+    single = run_module("training.plot", str(tiny_run), "--evaluations", check=True).stdout.splitlines()
+    assert single[0] == "| env steps | standard | one-step |" and len(single) == 2 + len(rows)

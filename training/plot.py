@@ -1,14 +1,16 @@
 """Learning curves of one or more runs, standard and one-step, mean and std over seeds.
 
-    python -m training.plot RUN [RUN ...] --out FIG.png [--table] [--diagnostics [--every STEPS]]
+    python -m training.plot RUN [RUN ...] --out FIG.png [--table] [--evaluations] [--diagnostics [--every STEPS]]
 
 A RUN is a run folder, a ``metrics.csv``, or a sweep folder (``training.sweep``: its
 trials, grouped by task and variant). Runs that differ only in their seed are grouped
 into one curve (mean, shaded one std); runs of several tasks give one figure per task
 (``FIG-TASK.png``). ``--table`` prints, as markdown, the last
 common evaluation of each group: mean and std over seeds of the seeds' mean returns, and
-each seed's value. ``--diagnostics`` prints each run's decoupled-prefix diagnostics
-(``diag/...``, logged with every evaluation) and alpha over training.
+each seed's value. ``--evaluations`` prints every evaluation of each run, one row per
+evaluation step: mean +- std over its episodes per protocol and the share of episodes
+that reach the time limit. ``--diagnostics`` prints each run's decoupled-prefix
+diagnostics (``diag/...``, logged with every evaluation) and alpha over training.
 
     python -m training.plot --models MODEL [MODEL ...] [--default NAME]
 
@@ -157,6 +159,41 @@ def summary_table(runs: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def _evaluation_cell(row: dict | None, protocol: str) -> str:
+    """``mean +- std (share%)`` of one evaluation and protocol ('-' where none)."""
+    if row is None:
+        return "-"
+    prefix = f"eval/{protocol}_" if f"eval/{protocol}_return_mean" in row else "eval/"  # a baseline: one protocol
+    cell = f"{float(row[prefix + 'return_mean']):.1f} +- {float(row[prefix + 'return_std']):.1f}"
+    share = row.get(prefix + "full_length")
+    return cell + (f" ({100 * float(share):.0f}%)" if share else "")
+
+
+def evaluations_table(runs: list[Path]) -> str:
+    """Markdown table of every evaluation of each run: a row per evaluation step, for each
+    run its standard and one-step ``mean +- std`` over episodes (the share of episodes
+    that reach the time limit), '-' where a run has no evaluation at that step."""
+    logs = []
+    for run in expand_sweeps(runs):
+        folder = run.parent if run.name == METRICS_FILE else run
+        rows = read_metrics(folder)
+        if not rows:
+            raise ValueError(f"{folder} has no {METRICS_FILE}")
+        config = folder / CONFIG_FILE
+        seed = json.loads(config.read_text()).get("seed", "-") if config.exists() else "-"
+        logs.append((_label(folder), seed, {int(r["step"]): r for r in rows}))
+    one_label = len({label for label, _, _ in logs}) == 1
+    columns = []
+    for label, seed, _ in logs:
+        name = "" if len(logs) == 1 else f"seed {seed} " if one_label else f"{label} s{seed} "
+        columns += [f"{name}standard", f"{name}one-step"]
+    lines = ["| env steps | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    for step in sorted({step for _, _, by_step in logs for step in by_step}):
+        cells = [_evaluation_cell(by_step.get(step), p) for _, _, by_step in logs for p in PROTOCOLS]
+        lines.append(f"| {step:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # The decoupled-prefix diagnostics (training.algo.diagnostics) and alpha, as tabulated.
 DIAGNOSTICS = (
     ("diag/residual_t0", "residual t=0", "{:.3f}"),
@@ -231,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="PNG file to write")
     parser.add_argument("--title", default=None, help="title prefix")
     parser.add_argument("--table", action="store_true", help="print the markdown summary of the last evaluation")
+    parser.add_argument("--evaluations", action="store_true", help="print every evaluation of each run as markdown")
     parser.add_argument(
         "--diagnostics", action="store_true", help="print each run's decoupled-prefix diagnostics as markdown"
     )
@@ -243,9 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--default", default=None, metavar="NAME", help="--models: the model to mark (default)")
     args = parser.parse_args(argv)
     if args.models:
-        if args.out is not None or args.table or args.diagnostics or args.every:
+        if args.out is not None or args.table or args.evaluations or args.diagnostics or args.every:
             print(
-                "error: --models prints the model table only; give no --out, --table, --diagnostics or --every",
+                "error: --models prints the model table only; give no --out, --table, --evaluations, "
+                "--diagnostics or --every",
                 file=sys.stderr,
             )
             return 2
@@ -255,8 +294,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return 0
-    if args.out is None and not (args.table or args.diagnostics):
-        print("error: give --out FIG.png, --table, --diagnostics, or several", file=sys.stderr)
+    if args.out is None and not (args.table or args.evaluations or args.diagnostics):
+        print("error: give --out FIG.png, --table, --evaluations, --diagnostics, or several", file=sys.stderr)
         return 2
     if args.every < 0:
         print(f"error: --every must be 0 or more, got {args.every}", file=sys.stderr)
@@ -264,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.table:
             print(summary_table(args.runs))
+        if args.evaluations:
+            print(evaluations_table(args.runs))
         if args.diagnostics:
             print(diagnostics_table(args.runs, args.every))
         if args.out is not None:
