@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import re
 import signal
 import subprocess
@@ -104,6 +105,28 @@ def test_sigterm_to_the_sweep_lets_the_running_trial_write_its_stop_checkpoint(t
     assert json.loads((trial / "trial.json").read_text())["status"] == "stopped"
 
 
+def test_a_trainer_stopped_from_outside_is_reported_stopped_and_the_others_run(tmp_path):
+    # `pkill -TERM -f training.train` on one trial mid-sweep: it checkpoints and is stopped,
+    # the sweep runs the next trial and then exits 1 (not every trial is finished).
+    sweep, storage = tmp_path / "two.toml", tmp_path / "storage"
+    two = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").split("[variants.shared]")[0]
+    sweep.write_text(two + '[variants.long]\nsteps = 1000000\n[variants.short]\nsteps = 300\n')  # fmt: skip
+    args = ["-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1", "--cpus", "1"]
+    driver = subprocess.Popen([PYTHON, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    long_trial = storage / "MultiGoal-v0-long-s0"
+    deadline = time.time() + 240
+    while time.time() < deadline and "step/s" not in (
+        (long_trial / "log.txt").read_text() if (long_trial / "log.txt").exists() else ""
+    ):
+        time.sleep(0.5)
+    os.kill(json.loads((long_trial / "trial.json").read_text())["pid"], signal.SIGTERM)
+    out, err = driver.communicate(timeout=300)
+    assert driver.returncode == 1, err[-2000:]
+    assert "stopped MultiGoal-v0-long-s0: run the same command again" in err and "FAILED" not in err, err[-2000:]
+    assert "1 of 2 trials finished, 0 failed and 1 stopped this time" in out, out[-2000:]
+    assert _statuses(storage) == {"MultiGoal-v0-long-s0": "stopped", "MultiGoal-v0-short-s0": "finished"}
+
+
 def test_a_trainer_stopped_by_a_signal_leaves_its_trial_stopped_not_failed():
     from training.sweep import trial_outcome
 
@@ -156,7 +179,7 @@ def test_a_fresh_sweep_folder_runs_its_sac_trials_too(tmp_path):
     proc = run_module("training.sweep", str(sweep), "--storage", str(storage), "--cpus", "1", "--refresh", "1",
                       timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "2 of 2 trials finished, 0 failed this time" in proc.stdout
+    assert "2 of 2 trials finished, 0 failed and 0 stopped this time" in proc.stdout
     assert _statuses(storage) == {"MultiGoal-v0-shared-s0": "finished", "MultiGoal-v0-sac-s0": "finished"}
     assert [int(r["step"]) for r in read_metrics(storage / "MultiGoal-v0-sac-s0")] == [300, 600]
     assert (storage / "MultiGoal-v0-sac-s0" / "log.txt").stat().st_size > 0

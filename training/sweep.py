@@ -439,16 +439,22 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: the trials checkpointed; run the same command again to continue", file=sys.stderr)
         return 130
-    failed = [r for r in results if r["status"] != "finished"]
+    failed = [r for r in results if r["status"] == "failed"]
     for result in failed:
         print(f"FAILED {result['name']} (exit {result['returncode']}):", file=sys.stderr)
         for line in result["tail"]:
             print(f"    {line}", file=sys.stderr)
+    stopped = [r for r in results if r["status"] == "stopped"]  # a trainer signalled: it checkpointed
+    for result in stopped:
+        print(f"stopped {result['name']}: run the same command again to continue it", file=sys.stderr)
     finished = sum(trial_status(Path(t.folder)) == "finished" for t in sweep.trials)
-    print(f"sweep {sweep.name}: {finished} of {len(sweep.trials)} trials finished, {len(failed)} failed this time")
+    print(
+        f"sweep {sweep.name}: {finished} of {len(sweep.trials)} trials finished, {len(failed)} failed "
+        f"and {len(stopped)} stopped this time"
+    )
     for trial in sweep.trials:
         print(progress_line(trial))
-    return 1 if failed else 0
+    return 1 if failed or stopped else 0
 
 
 if __name__ == "__main__":
