@@ -149,7 +149,7 @@ def grpc_echo_infer(act_dim: int, model_dir: str = ECHO_MODEL_DIR) -> Callable:
             hold(params["pause_us"].int64_param)
         rows = np.frombuffer(request.raw_input_contents[0], "<f4").reshape(list(request.inputs[0].shape))
         rows = rows.reshape(-1, rows.shape[-1])
-        if params["call_model"].bool_param if "call_model" in params else False:
+        if "call_model" in params and params["call_model"].bool_param:
             seed = params["seed"].int64_param if "seed" in params else None
             steps, candidates = params["steps"].int64_param, params["candidates"].int64_param
             _call_model(model_dir, request.model_name, rows, steps, candidates, seed)
