@@ -24,6 +24,21 @@ import numpy as np
 from clients.remote import TRANSPORTS, RemotePolicyError, remote_policy
 from envs import UsageError, summarize
 
+# MuJoCo's locomotion models (Hopper, Walker2d, HalfCheetah, ...) have a camera of this
+# name that follows the body. Gymnasium's default view is a free camera that stays where
+# the episode started, so a walker leaves the frame within a few seconds.
+TRACKING_CAMERA = "track"
+
+
+def tracking_camera(env) -> str | None:
+    """``TRACKING_CAMERA`` if the env is a MuJoCo env whose model has that camera."""
+    model = getattr(env.unwrapped, "model", None)
+    if model is None or not hasattr(model, "ncam"):
+        return None
+    import mujoco
+
+    return TRACKING_CAMERA if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, TRACKING_CAMERA) >= 0 else None
+
 
 def make_eval_env(env_id: str, num_envs: int, record_video: Path | None):
     """The env (or vector env) to evaluate on (``envs.make_env``: clear errors for bad ids)."""
@@ -37,6 +52,10 @@ def make_eval_env(env_id: str, num_envs: int, record_video: Path | None):
         return make_env(env_id)
     try:
         env = make_env(env_id, render_mode="rgb_array")
+        camera = tracking_camera(env)
+        if camera is not None:
+            env.close()
+            env = make_env(env_id, render_mode="rgb_array", camera_name=camera)
     except UsageError as exc:
         raise UsageError(f"{exc}; drop --record-video") from None
     try:  # headless machines may lack OpenGL: find out before any episode runs

@@ -9,13 +9,18 @@ from envs import multigoal  # noqa: F401  (registers MultiGoal-v0)
 from envs.errors import UsageError
 
 
-def make_env(env_id: str, seed: int | None = None, render_mode: str | None = None) -> gym.Env:
+def make_env(
+    env_id: str, seed: int | None = None, render_mode: str | None = None, camera_name: str | None = None
+) -> gym.Env:
     """Make a Gymnasium env and check that TRFP can drive it.
 
     TRFP needs a flat Box observation and a Box action space with finite bounds (the
     tanh squash maps onto them). ``seed`` seeds the action space (random exploration).
+    ``camera_name`` is a MuJoCo env's camera to render from.
     """
     kwargs = {} if render_mode is None else {"render_mode": render_mode}
+    if camera_name is not None:
+        kwargs["camera_name"] = camera_name
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.Error as exc:

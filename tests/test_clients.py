@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -286,6 +287,52 @@ def test_record_video_writes_an_mp4(server, tmp_path):
     assert made.returncode == 0 and "wrote" in made.stdout, made.stderr
     with Image.open(gif) as image:
         assert image.width == 64 and 1 <= image.n_frames <= 10 and image.info["loop"] == 0
+
+
+# Run in a child process: MuJoCo picks its OpenGL backend (MUJOCO_GL) when first imported.
+FOLLOW_SCRIPT = """
+import json, sys
+import mujoco
+from clients.eval import make_eval_env
+from envs import UsageError, make_env
+
+def body_pixels(frame):  # the bodies' brown: the floor is green-white and black, the sky blue-grey
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    return int(((r - b > 40) & (r > 80)).sum())
+
+try:
+    recorder = make_eval_env("Walker2d-v5", 1, sys.argv[1])
+except UsageError as exc:
+    sys.exit(f"cannot render frames here: {exc}")
+seen = {}
+for name, env in (("recorder", recorder), ("plain", make_env("Walker2d-v5", render_mode="rgb_array"))):
+    base = env.unwrapped
+    env.reset(seed=0)
+    at_start = body_pixels(base.render())
+    base.data.qpos[0] += 5.0  # the walker 5 m further on
+    mujoco.mj_forward(base.model, base.data)
+    seen[name] = [at_start, body_pixels(base.render())]
+    env.close()
+print(json.dumps(seen))
+"""
+
+
+def test_recorded_frames_follow_the_walker(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-c", FOLLOW_SCRIPT, str(tmp_path / "videos")],
+        cwd=REPO,
+        env=os.environ | {"MUJOCO_GL": "egl"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    if "cannot render frames here" in proc.stderr:
+        pytest.skip(proc.stderr.strip())
+    assert proc.returncode == 0, proc.stderr
+    seen = json.loads(proc.stdout)
+    start, moved = seen["recorder"]
+    assert start > 500 and moved > 0.8 * start, seen  # the recording's camera followed the body
+    assert seen["plain"][0] > 500 and seen["plain"][1] == 0, seen  # Gymnasium's default view lost it
 
 
 def test_clients_import_no_torch_and_no_onnxruntime():
