@@ -52,12 +52,17 @@ def make_eval_env(env_id: str, num_envs: int, record_video: Path | None):
         return make_env(env_id)
     try:
         env = make_env(env_id, render_mode="rgb_array")
-        camera = tracking_camera(env)
-        if camera is not None:
-            env.close()
-            env = make_env(env_id, render_mode="rgb_array", camera_name=camera)
     except UsageError as exc:
         raise UsageError(f"{exc}; drop --record-video") from None
+    camera = tracking_camera(env)
+    if camera is not None:
+        try:
+            tracked = make_env(env_id, render_mode="rgb_array", camera_name=camera)
+        except UsageError:  # an env that takes no camera_name keeps its default view
+            tracked = None
+        if tracked is not None:
+            env.close()
+            env = tracked
     try:  # headless machines may lack OpenGL: find out before any episode runs
         env.reset(seed=0)
         env.render()

@@ -292,28 +292,42 @@ def test_record_video_writes_an_mp4(server, tmp_path):
 # Run in a child process: MuJoCo picks its OpenGL backend (MUJOCO_GL) when first imported.
 FOLLOW_SCRIPT = """
 import json, sys
+import gymnasium as gym
 import mujoco
+from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 from clients.eval import make_eval_env
 from envs import UsageError, make_env
+
+class FixedArguments(Walker2dEnv):  # a custom env that takes no camera_name
+    def __init__(self, render_mode=None):
+        super().__init__(render_mode=render_mode)
+
+gym.register("FixedArguments-v0", entry_point=FixedArguments, max_episode_steps=1000)
 
 def body_pixels(frame):  # the bodies' brown: the floor is green-white and black, the sky blue-grey
     r, g, b = (frame[..., i].astype(int) for i in range(3))
     return int(((r - b > 40) & (r > 80)).sum())
 
-try:
-    recorder = make_eval_env("Walker2d-v5", 1, sys.argv[1])
-except UsageError as exc:
-    sys.exit(f"cannot render frames here: {exc}")
-seen = {}
-for name, env in (("recorder", recorder), ("plain", make_env("Walker2d-v5", render_mode="rgb_array"))):
+def seen(make):  # one env at a time: one OpenGL context current
+    env = make()
     base = env.unwrapped
     env.reset(seed=0)
     at_start = body_pixels(base.render())
     base.data.qpos[0] += 5.0  # the walker 5 m further on
     mujoco.mj_forward(base.model, base.data)
-    seen[name] = [at_start, body_pixels(base.render())]
+    moved = body_pixels(base.render())
     env.close()
-print(json.dumps(seen))
+    return [at_start, moved]
+
+try:
+    recorder = seen(lambda: make_eval_env("Walker2d-v5", 1, sys.argv[1]))
+except UsageError as exc:
+    sys.exit(f"cannot render frames here: {exc}")
+print(json.dumps({
+    "recorder": recorder,
+    "plain": seen(lambda: make_env("Walker2d-v5", render_mode="rgb_array")),  # Gymnasium's default view
+    "custom": seen(lambda: make_eval_env("FixedArguments-v0", 1, sys.argv[1] + "-custom")),
+}))
 """
 
 
@@ -333,6 +347,7 @@ def test_recorded_frames_follow_the_walker(tmp_path):
     start, moved = seen["recorder"]
     assert start > 500 and moved > 0.8 * start, seen  # the recording's camera followed the body
     assert seen["plain"][0] > 500 and seen["plain"][1] == 0, seen  # Gymnasium's default view lost it
+    assert seen["custom"] == seen["plain"], seen  # an env without camera_name: recorded as before
 
 
 def test_clients_import_no_torch_and_no_onnxruntime():
