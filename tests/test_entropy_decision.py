@@ -85,12 +85,30 @@ def test_multigoal_vetoes_a_change_that_reaches_fewer_goals(tmp_path):
     assert vetoed in out
 
 
+def test_the_accounting_is_decided_once_the_shared_prefix_arms_are_complete(tmp_path):
+    tail_ahead = {("A-v5", ("tail", p)): [1200.0] for p in ("shared", "separate")}
+    folders = fake_experiment(tmp_path, tail_ahead)
+    separate = [f for f in folders if "-separate-" in f]
+    proc = run_module("tools.entropy_decision", *[f for f in folders if f not in separate[-2:]])
+    assert proc.returncode == 1, proc.stderr
+    assert "**Accounting: `tail`** (one-step score ratio 1.095 >= 1.05, lower on no task" in proc.stdout
+    assert "**Prefix network: not decided**: 2 trial(s) missing" in proc.stdout
+    assert "- MultiGoal-v0 tail/separate seed 1\n- MultiGoal-v0 tail/separate seed 2" in proc.stdout
+    assert "| A-v5 | tail | shared |" in proc.stdout and "| A-v5 | tail | separate |" not in proc.stdout
+    assert "Goal for" not in proc.stdout  # the goal is the decided default's: both decisions
+    # Without the separate arms at all, the accounting is decided the same way.
+    alone = run_module("tools.entropy_decision", *[f for f in folders if f not in separate])
+    assert alone.returncode == 1 and "**Accounting: `tail`**" in alone.stdout
+    assert "**Prefix network: not decided**: 18 trial(s) missing" in alone.stdout
+
+
 def test_nothing_is_decided_on_part_of_the_grid_across_precisions_or_with_a_run_twice(tmp_path):
     fp32 = fake_experiment(tmp_path / "fp32", {})
     bf16 = fake_experiment(tmp_path / "bf16", {}, precision="bf16")
-    proc = run_module("tools.entropy_decision", *fp32[:-1])  # the last: MultiGoal-v0 tail/separate seed 2
-    assert proc.returncode == 1 and "- MultiGoal-v0 tail/separate seed 2" in proc.stdout
-    assert "Accounting" not in proc.stdout
+    shared = [f for f in fp32 if "-shared-" in f]
+    proc = run_module("tools.entropy_decision", *[f for f in fp32 if f != shared[-1]])
+    assert proc.returncode == 1 and "not decided: 1 trial(s)" in proc.stdout  # a shared-prefix arm short
+    assert "- MultiGoal-v0 tail/shared seed 2" in proc.stdout and "Accounting" not in proc.stdout
     proc = run_module("tools.entropy_decision", *[f for f in fp32 if "MultiGoal" not in f])
     assert proc.returncode == 1 and "- MultiGoal-v0 surrogate/shared seed 0" in proc.stdout  # the veto needs it
     proc = run_module("tools.entropy_decision", *fp32[:-1], bf16[-1])

@@ -189,6 +189,13 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     sweep, storage = tmp_path / "fail.toml", tmp_path / "storage"
     one_seed = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("steps = 600", "steps = 300")
     sweep.write_text(one_seed + '\n[variants.gpu]\ndevice = "cuda"\n')  # no CUDA here: fails at run time
+    # --variant runs only the variants named: the failing one is not started.
+    only = run_module("training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1", "--variant", "shared",
+                      "--variant", "separate", timeout=400)  # fmt: skip
+    assert only.returncode == 0, only.stdout[-2000:] + only.stderr[-2000:]
+    assert "sweep tiny: 3 trials; variants shared, separate: 2 trials, 0 finished already" in only.stdout
+    assert "2 of 3 trials finished, 0 failed and 0 stopped this time" in only.stdout
+    assert not (storage / "MultiGoal-v0-gpu-s0").exists()
     proc = subprocess.run(
         [PYTHON, "-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1"],
         cwd=REPO, capture_output=True, text=True, timeout=400,
@@ -196,7 +203,7 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     if "FAILED" not in proc.stderr:
         pytest.skip("this machine has CUDA: the failing variant ran")
     assert proc.returncode == 1 and "FAILED MultiGoal-v0-gpu-s0" in proc.stderr and "CUDA" in proc.stderr
-    assert "2 of 3 trials finished, 1 failed" in proc.stdout
+    assert "2 finished already" in proc.stdout and "2 of 3 trials finished, 1 failed" in proc.stdout
 
 
 def test_dry_run_lists_the_trials_with_overrides(tmp_path):
@@ -209,6 +216,14 @@ def test_dry_run_lists_the_trials_with_overrides(tmp_path):
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 4 and all("--steps 50" in line and "--hidden-sizes 8 8" in line for line in lines)
     assert not (tmp_path / "s").exists()
+    only = run_module("training.sweep", str(sweep), "--dry-run", "--variant", "separate", check=True)
+    assert [line.split()[0] for line in only.stdout.strip().splitlines()] == [
+        "MultiGoal-v0-separate-s0",
+        "MultiGoal-v0-separate-s1",
+    ]
+    unknown = run_module("training.sweep", str(sweep), "--dry-run", "--variant", "shard")
+    assert unknown.returncode == 2 and "--variant 'shard': " in unknown.stderr
+    assert "has the variants shared, separate" in unknown.stderr
 
 
 def test_a_sac_trial_gets_every_field_the_baseline_takes(tmp_path):

@@ -22,8 +22,10 @@ arm must have run at one precision. The rule, fixed before the last trials finis
 
 Then checks the goal for the chosen default: one-step >= 95% of standard and >= SAC's
 mean on every MuJoCo task, and every MultiGoal-v0 goal reached in at least 3 of 20
-episodes under both protocols. Prints markdown; exits 1 while a trial is missing or
-short of its step (nothing is decided on part of the grid), 2 on bad input.
+episodes under both protocols. Prints markdown. The accounting is decided once both
+shared-prefix arms have their final evaluation on every task and seed (MultiGoal-v0
+included): that comparison reads nothing else. The prefix kind and the goal wait for the
+whole grid. Exits 1 until both are decided (the missing trials listed), 2 on bad input.
 """
 
 from __future__ import annotations
@@ -106,13 +108,14 @@ def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) 
     if grid and MULTIGOAL not in grid:  # the veto needs it: every arm counts as missing there
         grid[MULTIGOAL] = defaultdict(dict)
     missing = [
-        f"{task} {a}/{p} seed {seed}"
-        for task in sorted(grid)
-        for a, p in arms
-        for seed in seeds
-        if seed not in grid[task][(a, p)]
+        (task, arm, seed) for task in sorted(grid) for arm in arms for seed in seeds if seed not in grid[task][arm]
     ]
     return grid, precisions, missing
+
+
+def missing_lines(missing: list[tuple]) -> list[str]:
+    """One markdown item per missing trial."""
+    return [f"- {task} {'/'.join(arm)} seed {seed}" for task, arm, seed in missing]
 
 
 def mujoco_tasks(grid: dict) -> list[str]:
@@ -171,15 +174,15 @@ def decide(grid: dict, challenger: tuple, incumbent: tuple) -> tuple[tuple, str]
     return challenger, f"{why} >= {GAIN}, lower on no task beyond the seeds' std: `{label(challenger)}`"
 
 
-def table(grid: dict, seeds: list[int]) -> list[str]:
-    """Every arm on every task: mean +- std over seeds and each seed."""
+def table(grid: dict, seeds: list[int], arms: list[tuple] | None = None) -> list[str]:
+    """Every arm (or those of ``arms``) on every task: mean +- std over seeds and each seed."""
     lines = [
         "| task | accounting | prefix | standard | one-step | one-step / standard | per seed (standard / one-step) "
         "| distinct goals |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for task in sorted(grid):
-        for arm in [(a, p) for a in ACCOUNTINGS for p in PREFIXES]:
+        for arm in arms or [(a, p) for a in ACCOUNTINGS for p in PREFIXES]:
             (std_mean, std_std), (one_mean, one_std) = (protocol_stats(grid, task, arm, p) for p in PROTOCOLS)
             runs = [grid[task][arm][s] for s in seeds]
             per_seed = ", ".join(f"{r['standard']:.1f} / {r['one_step']:.1f}" for r in runs)
@@ -235,6 +238,26 @@ def report(grid: dict, seeds: list[int], step: int, multigoal_step: int, precisi
     return "\n".join(lines)
 
 
+def accounting_report(
+    grid: dict, seeds: list[int], step: int, multigoal_step: int, precision: str, missing: list[tuple]
+) -> str:
+    """The accounting's decision alone (both shared-prefix arms complete), and the trials
+    that the prefix decision still waits for."""
+    shared = [(a, "shared") for a in ACCOUNTINGS]
+    arm, why = decide(grid, ("tail", "shared"), ("surrogate", "shared"))
+    lines = [
+        f"Final evaluation at {step:,} env steps ({MULTIGOAL}: {multigoal_step:,}), seeds "
+        f"{', '.join(map(str, seeds))}, {precision}, the shared-prefix arms; mean +- std over seeds, then every seed:",
+        "",
+        *table(grid, seeds, shared),
+        "",
+        f"**Accounting: `{arm[0]}`** ({why}).",
+        f"**Prefix network: not decided**: {len(missing)} trial(s) missing or short of their final evaluation:",
+        *missing_lines(missing),
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = argparse.ArgumentParser(prog="python -m tools.entropy_decision", description=__doc__.split("\n\n")[0])
@@ -250,9 +273,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("no TRFP run of a MuJoCo task with these seeds among the runs given")
         if len(used) > 1:
             raise ValueError(f"the arms ran at different precisions ({', '.join(sorted(used))}); runs must match")
-        if missing:
+        if any(arm[1] == "shared" for _task, arm, _seed in missing):
             print(f"not decided: {len(missing)} trial(s) missing or short of their final evaluation:")
-            print("\n".join(f"- {m}" for m in missing))
+            print("\n".join(missing_lines(missing)))
+            return 1
+        if missing:
+            print(accounting_report(grid, args.seeds, args.steps, args.multigoal_steps, used.pop(), missing))
             return 1
         text = report(grid, args.seeds, args.steps, args.multigoal_steps, used.pop())
     except (ValueError, KeyError, json.JSONDecodeError) as exc:

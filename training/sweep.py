@@ -353,8 +353,16 @@ def connect(address: str, cpus: int | None = None) -> None:
         ray.init(address=address, log_to_driver=False)
 
 
-def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float, cpus: int | None = None) -> list[dict]:
-    """Run the unfinished trials on Ray; returns each trial's result (finished ones skipped)."""
+def run_sweep(
+    sweep: Sweep,
+    storage: Path,
+    address: str,
+    refresh_s: float,
+    cpus: int | None = None,
+    variants: list[str] | None = None,
+) -> list[dict]:
+    """Run the unfinished trials on Ray (only those of ``variants`` when given); returns each
+    trial's result (finished ones skipped)."""
     import ray
 
     storage.mkdir(parents=True, exist_ok=True)
@@ -362,10 +370,10 @@ def run_sweep(sweep: Sweep, storage: Path, address: str, refresh_s: float, cpus:
         storage / SWEEP_FILE.format(name=sweep.name),
         json.dumps({"name": sweep.name, "trials": [dataclasses.asdict(t) for t in sweep.trials]}, indent=2),
     )
-    todo = [t for t in sweep.trials if trial_status(Path(t.folder)) != "finished"]
-    print(
-        f"sweep {sweep.name}: {len(sweep.trials)} trials, {len(sweep.trials) - len(todo)} finished already", flush=True
-    )
+    chosen = [t for t in sweep.trials if not variants or t.variant in variants]
+    todo = [t for t in chosen if trial_status(Path(t.folder)) != "finished"]
+    chosen_line = f"; variants {', '.join(variants)}: {len(chosen)} trials" if variants else ""
+    print(f"sweep {sweep.name}: {len(sweep.trials)} trials{chosen_line}, {len(chosen) - len(todo)} finished already")
     if not todo:
         return []
     connect(address, cpus)
@@ -408,6 +416,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field in every trial")
     p.add_argument("--refresh", type=float, default=30.0, help="seconds between progress blocks")
     p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="run only this variant's trials (repeatable); the others are left as they are",
+    )
+    p.add_argument(
         "--cpus",
         type=int,
         default=None,
@@ -422,17 +437,23 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"--set {item!r}: expected FIELD=VALUE")
             overrides[key] = parse_value(value)
         sweep = load_sweep(args.sweep, overrides)
+        names = list(dict.fromkeys(t.variant for t in sweep.trials))
+        for variant in args.variant:
+            if variant not in names:
+                raise UsageError(f"--variant {variant!r}: {args.sweep} has the variants {', '.join(names)}")
         storage = args.storage or Path("runs") / "sweeps" / sweep.name
         for trial in sweep.trials:
             trial.folder = str((storage / trial.name).resolve())
         if args.dry_run:
             for trial in sweep.trials:
+                if args.variant and trial.variant not in args.variant:
+                    continue
                 status = trial_status(Path(trial.folder))
                 print(f"{trial.name:<40} {status:<9} python {' '.join(trial.command())}")
             return 0
         if args.cpus is not None and (args.cpus < 1 or args.address != "local"):
             raise UsageError("--cpus must be at least 1 and goes with --address local (a cluster has its own)")
-        results = run_sweep(sweep, storage, args.address, args.refresh, args.cpus)
+        results = run_sweep(sweep, storage, args.address, args.refresh, args.cpus, args.variant)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
