@@ -33,10 +33,14 @@ TRACKING_CAMERA = "track"
 def tracking_camera(env) -> str | None:
     """``TRACKING_CAMERA`` if the env is a MuJoCo env whose model has that camera."""
     model = getattr(env.unwrapped, "model", None)
-    if model is None or not hasattr(model, "ncam"):
+    if model is None:
         return None
-    import mujoco
-
+    try:
+        import mujoco
+    except ImportError:
+        return None
+    if not isinstance(model, mujoco.MjModel):
+        return None
     return TRACKING_CAMERA if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, TRACKING_CAMERA) >= 0 else None
 
 
@@ -58,7 +62,7 @@ def make_eval_env(env_id: str, num_envs: int, record_video: Path | None):
     if camera is not None:
         try:
             tracked = make_env(env_id, render_mode="rgb_array", camera_name=camera)
-        except UsageError:  # an env that takes no camera_name keeps its default view
+        except Exception:  # an env that takes no camera_name (or its own camera) keeps its default view
             tracked = None
         if tracked is not None:
             env.close()

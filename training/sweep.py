@@ -438,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
             overrides[key] = parse_value(value)
         sweep = load_sweep(args.sweep, overrides)
         names = list(dict.fromkeys(t.variant for t in sweep.trials))
+        args.variant = list(dict.fromkeys(args.variant))  # a name given twice counts once
         for variant in args.variant:
             if variant not in names:
                 raise UsageError(f"--variant {variant!r}: {args.sweep} has the variants {', '.join(names)}")
