@@ -10,6 +10,7 @@ from tests.test_tools import _fake_run
 
 ARMS = [("surrogate", "shared"), ("surrogate", "separate"), ("tail", "shared"), ("tail", "separate")]
 BALANCED = {"standard": (5, 5, 5, 5), "one_step": (5, 5, 5, 5)}
+TASKS = ["--tasks", "A-v5", "B-v5"]  # the made-up tasks that decide
 
 
 def _value(table: dict | None, key: tuple, default: float, seed: int) -> float:
@@ -43,7 +44,7 @@ def fake_experiment(root, one_step: dict, standard: dict | None = None, goals: d
 
 
 def decide(folders: list) -> str:
-    proc = run_module("tools.entropy_decision", *folders)
+    proc = run_module("tools.entropy_decision", *folders, *TASKS)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return proc.stdout
 
@@ -89,7 +90,7 @@ def test_the_accounting_is_decided_once_the_shared_prefix_arms_are_complete(tmp_
     tail_ahead = {("A-v5", ("tail", p)): [1200.0] for p in ("shared", "separate")}
     folders = fake_experiment(tmp_path, tail_ahead)
     separate = [f for f in folders if "-separate-" in f]
-    proc = run_module("tools.entropy_decision", *[f for f in folders if f not in separate[-2:]])
+    proc = run_module("tools.entropy_decision", *[f for f in folders if f not in separate[-2:]], *TASKS)
     assert proc.returncode == 1, proc.stderr
     assert "**Accounting: `tail`** (one-step score ratio 1.095 >= 1.05, lower on no task" in proc.stdout
     assert "**Prefix network: not decided**: 2 trial(s) missing" in proc.stdout
@@ -97,7 +98,7 @@ def test_the_accounting_is_decided_once_the_shared_prefix_arms_are_complete(tmp_
     assert "| A-v5 | tail | shared |" in proc.stdout and "| A-v5 | tail | separate |" not in proc.stdout
     assert "Goal for" not in proc.stdout  # the goal is the decided default's: both decisions
     # Without the separate arms at all, the accounting is decided the same way.
-    alone = run_module("tools.entropy_decision", *[f for f in folders if f not in separate])
+    alone = run_module("tools.entropy_decision", *[f for f in folders if f not in separate], *TASKS)
     assert alone.returncode == 1 and "**Accounting: `tail`**" in alone.stdout
     assert "**Prefix network: not decided**: 18 trial(s) missing" in alone.stdout
 
@@ -106,20 +107,31 @@ def test_nothing_is_decided_on_part_of_the_grid_across_precisions_or_with_a_run_
     fp32 = fake_experiment(tmp_path / "fp32", {})
     bf16 = fake_experiment(tmp_path / "bf16", {}, precision="bf16")
     shared = [f for f in fp32 if "-shared-" in f]
-    proc = run_module("tools.entropy_decision", *[f for f in fp32 if f != shared[-1]])
+    proc = run_module("tools.entropy_decision", *[f for f in fp32 if f != shared[-1]], *TASKS)
     assert proc.returncode == 1 and "not decided: 1 trial(s)" in proc.stdout  # a shared-prefix arm short
     assert "- MultiGoal-v0 tail/shared seed 2" in proc.stdout and "Accounting" not in proc.stdout
-    proc = run_module("tools.entropy_decision", *[f for f in fp32 if "MultiGoal" not in f])
+    proc = run_module("tools.entropy_decision", *[f for f in fp32 if "MultiGoal" not in f], *TASKS)
     assert proc.returncode == 1 and "- MultiGoal-v0 surrogate/shared seed 0" in proc.stdout  # the veto needs it
-    proc = run_module("tools.entropy_decision", *fp32[:-1], bf16[-1])
+    proc = run_module("tools.entropy_decision", *fp32[:-1], bf16[-1], *TASKS)
     assert proc.returncode == 2 and "different precisions (bf16, fp32)" in proc.stderr
-    proc = run_module("tools.entropy_decision", *fp32, bf16[-1])
+    proc = run_module("tools.entropy_decision", *fp32, bf16[-1], *TASKS)
     assert proc.returncode == 2 and "a second run of MultiGoal-v0 tail/separate seed 2" in proc.stderr
     assert "Traceback" not in proc.stderr
     copy = tmp_path / "copy" / Path(fp32[-1]).name  # a finished trial also kept in docs/runs: the same run
     shutil.copytree(fp32[-1], copy)
     alone, with_copy = (
-        run_module("tools.entropy_decision", *fp32),
-        run_module("tools.entropy_decision", *fp32, str(copy)),
+        run_module("tools.entropy_decision", *fp32, *TASKS),
+        run_module("tools.entropy_decision", *fp32, str(copy), *TASKS),
     )
     assert with_copy.returncode == alone.returncode == 0 and with_copy.stdout == alone.stdout
+
+
+def test_a_task_without_runs_is_missing_and_a_run_of_another_task_is_refused(tmp_path):
+    folders = fake_experiment(tmp_path, {})
+    proc = run_module("tools.entropy_decision", *folders, "--tasks", "A-v5", "B-v5", "C-v5")
+    assert proc.returncode == 1 and "not decided: 12 trial(s)" in proc.stdout  # 4 arms x 3 seeds of C-v5
+    assert "- C-v5 surrogate/shared seed 0" in proc.stdout and "Accounting" not in proc.stdout
+    proc = run_module("tools.entropy_decision", *folders, "--tasks", "A-v5")
+    assert proc.returncode == 2 and "is a run of B-v5, not of a task that decides (A-v5; --tasks)" in proc.stderr
+    proc = run_module("tools.entropy_decision", *folders)  # the default tasks: Hopper-v5 and HalfCheetah-v5
+    assert proc.returncode == 2 and "is a run of A-v5" in proc.stderr and "Traceback" not in proc.stderr

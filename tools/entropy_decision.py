@@ -1,10 +1,12 @@
 """The entropy-accounting experiment's decision, computed from its run folders.
 
     python -m tools.entropy_decision docs/runs/dp/*-s[0-9] docs/runs/entropy/*-s[0-9] [--seeds 0 1 2]
+        [--tasks Hopper-v5 HalfCheetah-v5]
 
 Arms: the accounting (``surrogate``: the paper's log N(u0) plus the tail transitions;
 ``tail``: the tail term alone, ``--no-surrogate-u0``) x the prefix network (``shared``,
-``separate``), on the MuJoCo tasks given (final evaluation at ``--steps``) and on
+``separate``), on the MuJoCo tasks of ``--tasks`` (final evaluation at ``--steps``; a
+task or arm without runs counts as missing, a run of another task is refused) and on
 MultiGoal-v0 (final evaluation at ``--multigoal-steps``, goal visits from its metrics).
 SB3 SAC runs (``training.baselines``) of the same seeds are the goal's reference. Every
 arm must have run at one precision. The rule, fixed before the last trials finished:
@@ -49,6 +51,7 @@ GAIN = 1.05  # the challenger's score must be 5% above the incumbent's
 MULTIGOAL = "MultiGoal-v0"
 GOALS = ("0", "1", "2", "3")
 GOAL_VISITS = 3  # the goal: each goal in at least 3 of 20 episodes
+TASKS = ["Hopper-v5", "HalfCheetah-v5"]  # the MuJoCo tasks whose returns decide
 
 
 def arm_of(config: dict) -> tuple[str, str]:
@@ -68,8 +71,12 @@ def goal_visits(folder: Path, step: int) -> dict[str, dict[str, int]] | None:
     return None
 
 
-def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) -> tuple[dict, dict, list[str]]:
-    """The grid {task: {arm or "sac": {seed: result}}}, each arm's precisions, what is missing."""
+def collect(
+    runs: list[Path], seeds: list[int], step: int, multigoal_step: int, tasks: list[str] = TASKS
+) -> tuple[dict, dict, list[tuple]]:
+    """The grid {task: {arm or "sac": {seed: result}}}, each arm's precisions, what is missing
+    (every trial of ``tasks`` and MultiGoal-v0: a task with no run given is missing, not
+    left out of the decision)."""
     grid: dict = defaultdict(lambda: defaultdict(dict))
     precisions: dict = defaultdict(set)
     seen: dict = {}  # (env, arm, seed) -> the run's config and metrics, as bytes
@@ -79,6 +86,8 @@ def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) 
             raise ValueError(f"{folder} is not a run folder (no {CONFIG_FILE} or {METRICS_FILE})")
         config = json.loads((folder / CONFIG_FILE).read_text())
         env, seed = config["env"], int(config["seed"])
+        if env not in tasks and env != MULTIGOAL:
+            raise ValueError(f"{folder} is a run of {env}, not of a task that decides ({', '.join(tasks)}; --tasks)")
         if seed not in seeds:
             continue
         if "algorithm" in config:  # an SB3 SAC baseline
@@ -105,8 +114,8 @@ def collect(runs: list[Path], seeds: list[int], step: int, multigoal_step: int) 
             if returns is not None:
                 grid[env][arm][seed] = returns
     arms = [(a, p) for a in ACCOUNTINGS for p in PREFIXES]
-    if grid and MULTIGOAL not in grid:  # the veto needs it: every arm counts as missing there
-        grid[MULTIGOAL] = defaultdict(dict)
+    for task in (*tasks, MULTIGOAL):  # MultiGoal-v0 for the veto
+        grid[task]  # noqa: B018 - touched: a task without runs has every trial missing
     missing = [
         (task, arm, seed) for task in sorted(grid) for arm in arms for seed in seeds if seed not in grid[task][arm]
     ]
@@ -263,14 +272,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.entropy_decision", description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of the experiment (TRFP and SAC)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--tasks", nargs="+", default=TASKS, help="the MuJoCo tasks whose returns decide")
     parser.add_argument("--steps", type=int, default=100_000, help="the evaluation that counts (MuJoCo tasks)")
     parser.add_argument("--multigoal-steps", type=int, default=20_000, help="the evaluation that counts (MultiGoal)")
     args = parser.parse_args(argv)
     try:
-        grid, precisions, missing = collect(args.runs, args.seeds, args.steps, args.multigoal_steps)
+        grid, precisions, missing = collect(args.runs, args.seeds, args.steps, args.multigoal_steps, args.tasks)
         used = set().union(*precisions.values())
-        if not mujoco_tasks(grid):
-            raise ValueError("no TRFP run of a MuJoCo task with these seeds among the runs given")
+        if MULTIGOAL in args.tasks:
+            raise ValueError(f"--tasks: {MULTIGOAL} vetoes a change, it does not decide one; name the MuJoCo tasks")
         if len(used) > 1:
             raise ValueError(f"the arms ran at different precisions ({', '.join(sorted(used))}); runs must match")
         if any(arm[1] == "shared" for _task, arm, _seed in missing):
