@@ -135,3 +135,14 @@ def test_a_task_without_runs_is_missing_and_a_run_of_another_task_is_refused(tmp
     assert proc.returncode == 2 and "is a run of B-v5, not of a task that decides (A-v5; --tasks)" in proc.stderr
     proc = run_module("tools.entropy_decision", *folders)  # the default tasks: Hopper-v5 and HalfCheetah-v5
     assert proc.returncode == 2 and "is a run of A-v5" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_trial_without_an_evaluation_yet_counts_as_missing(tmp_path):
+    folders = fake_experiment(tmp_path, {})
+    (Path(folders[0]) / "metrics.csv").unlink()  # A-v5 surrogate/shared seed 0, stopped before its first evaluation
+    proc = run_module("tools.entropy_decision", *folders, *TASKS)
+    assert proc.returncode == 1 and "not decided: 1 trial(s)" in proc.stdout, proc.stderr
+    assert "- A-v5 surrogate/shared seed 0" in proc.stdout
+    (Path(folders[0]) / "config.json").unlink()
+    proc = run_module("tools.entropy_decision", *folders, *TASKS)
+    assert proc.returncode == 2 and "is not a run folder (no config.json)" in proc.stderr

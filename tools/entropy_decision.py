@@ -82,8 +82,10 @@ def collect(
     seen: dict = {}  # (env, arm, seed) -> the run's config and metrics, as bytes
     for run in runs:
         folder = run.parent if run.name == METRICS_FILE else run
-        if not (folder / CONFIG_FILE).exists() or not (folder / METRICS_FILE).exists():
-            raise ValueError(f"{folder} is not a run folder (no {CONFIG_FILE} or {METRICS_FILE})")
+        if not (folder / CONFIG_FILE).exists():
+            raise ValueError(f"{folder} is not a run folder (no {CONFIG_FILE})")
+        if not (folder / METRICS_FILE).exists():
+            continue  # a trial started before its first evaluation: its result is missing
         config = json.loads((folder / CONFIG_FILE).read_text())
         env, seed = config["env"], int(config["seed"])
         if env not in tasks and env != MULTIGOAL:
