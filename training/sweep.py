@@ -373,7 +373,8 @@ def run_sweep(
     chosen = [t for t in sweep.trials if not variants or t.variant in variants]
     todo = [t for t in chosen if trial_status(Path(t.folder)) != "finished"]
     chosen_line = f"; variants {', '.join(variants)}: {len(chosen)} trials" if variants else ""
-    print(f"sweep {sweep.name}: {len(sweep.trials)} trials{chosen_line}, {len(chosen) - len(todo)} finished already")
+    finished = len(chosen) - len(todo)
+    print(f"sweep {sweep.name}: {len(sweep.trials)} trials{chosen_line}, {finished} finished already", flush=True)
     if not todo:
         return []
     connect(address, cpus)
