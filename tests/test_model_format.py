@@ -94,7 +94,9 @@ def test_write_replaces_a_folder_only_when_complete(shipped_model, tmp_path):
 def test_shipped_models_are_valid_and_trained(folder):
     card = load_card(folder)
     assert card.name == folder.name == card.env_id
-    assert card.training.finished and card.training.command.startswith("python -m training.train")
+    # A shipped model is a finished run or a snapshot a rule picked during one.
+    assert card.training.finished or card.training.snapshot is not None
+    assert card.training.command.startswith("python -m training.train")
     assert {"standard", "one_step"} <= set(card.eval)
     for name in ONNX_FILES:
         assert (folder / name).stat().st_size < 2_000_000
