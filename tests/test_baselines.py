@@ -26,7 +26,10 @@ LONG = ["--env", "MultiGoal-v0", "--steps", "900", "--learning-starts", "100", "
         "--eval-episodes", "2", "--hidden-sizes", "32", "32", "--batch-size", "32", "--threads", "1"]  # fmt: skip
 
 
-def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
+def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path, monkeypatch):
+    temp = tmp_path / "temp"  # the children's temp dir: SB3's logger leaves no folder there
+    temp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(temp))
     sac = tmp_path / "sac"
     args = [
         "--env",
@@ -51,6 +54,7 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path):
     again = run_module("training.baselines", *args, "--out", str(sac))
     assert again.returncode == 2 and "already exists" in again.stderr
     tiny_sac = [*args, "--eval-episodes", "2", "--hidden-sizes", "32", "32"]
+    assert not list(temp.glob("SB3-*"))
     kept = run_module("training.baselines", *tiny_sac, "--out", str(sac), "--resume", check=True)
     assert "finished already" in kept.stderr and [int(r["step"]) for r in read_metrics(sac)] == [150, 300]
     # A run stopped at 150 resumes from its checkpoint (model, replayed buffer, RNG) up to 300,

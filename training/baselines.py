@@ -55,6 +55,7 @@ import numpy as np
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 
 from envs import UsageError, make_env, run_episodes, summarize
 from training.algo.numerics import flush_subnormals
@@ -410,6 +411,9 @@ class SACRun:
             atomic_write_text(out / CONFIG_FILE, json.dumps(self.record, indent=2) + "\n")
             self.model, self.wall_before = new_sac(config, self.env), 0.0
         done = self.model.num_timesteps
+        # The run logs its own metrics; SB3's default logger would leave an empty
+        # SB3-<date> folder in the temp dir at every learn().
+        self.model.set_logger(Logger(folder=None, output_formats=[]))
         self.started = time.perf_counter() - self.wall_before  # the replay is not training time
         hooks = EvaluateAndCheckpoint(self, self.eval_env, MetricsCSV(out), done)
         with StopRequest() as stop:
