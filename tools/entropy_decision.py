@@ -9,7 +9,7 @@ Arms: the accounting (``surrogate``: the paper's log N(u0) plus the tail transit
 task or arm without runs counts as missing, a run of another task is refused) and on
 MultiGoal-v0 (final evaluation at ``--multigoal-steps``, goal visits from its metrics).
 SB3 SAC runs (``training.baselines``) of the same seeds are the goal's reference. Every
-arm must have run at one precision. The rule, fixed before the last trials finished:
+arm must have run at one precision. The rule, fixed before any trial of the grid ran:
 
 - A challenger replaces the incumbent when, on the one-step protocol, its score (the mean
   over tasks of its mean return divided by the two arms' mean on that task) is at least
