@@ -102,13 +102,49 @@ def test_the_replayed_buffer_is_the_buffer_the_run_trained_on(tmp_path):
     assert np.array_equal(resumed.obs, run.obs) and resumed.episode_return == run.episode_return
 
 
+def resume_argv(run: Path) -> list[str]:
+    return [*TINY, "--seed", "0", "--steps", "600", "--out", str(run), "--resume"]
+
+
 def resume_error(run: Path) -> str:
-    """Resume ``run``; it must be refused with one line and exit code 2, changing nothing."""
-    before = (checkpoint_dir(run) / MANIFEST_FILE).read_bytes()
-    proc = run_module("training.train", *TINY, "--seed", "0", "--steps", "600", "--out", str(run), "--resume")
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert (checkpoint_dir(run) / MANIFEST_FILE).read_bytes() == before
-    return proc.stderr.strip().splitlines()[-1]
+    """Resume ``run`` by the command line; it must be refused with one line and exit code 2,
+    changing nothing."""
+    return resume_errors([run], command_line=True)[run]
+
+
+# One process resumes every folder in turn with training.train's main (what the command
+# line runs), so that the refusals, which differ only in the check that fails, cost one
+# process start instead of one each.
+RESUME_EACH = """
+import contextlib, io, json, sys
+from training.train import main
+results = []
+for argv in json.loads(sys.argv[1]):
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        code = main(argv)
+    results.append([code, err.getvalue()])
+print(json.dumps(results))
+"""
+
+
+def resume_errors(runs: list[Path], command_line: bool = False) -> dict[Path, str]:
+    """The last stderr line of each refused resume (exit code 2, no traceback, the
+    manifest unchanged), by folder."""
+    before = {run: (checkpoint_dir(run) / MANIFEST_FILE).read_bytes() for run in runs}
+    if command_line:
+        procs = [run_module("training.train", *resume_argv(run)) for run in runs]
+        results = [(proc.returncode, proc.stderr) for proc in procs]
+    else:
+        argv = json.dumps([resume_argv(run) for run in runs])
+        proc = subprocess.run([PYTHON, "-c", RESUME_EACH, argv], cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        results = json.loads(proc.stdout.strip().splitlines()[-1])
+    errors = {}
+    for run, (code, stderr) in zip(runs, results):
+        assert code == 2 and "Traceback" not in stderr, (run, stderr)
+        assert (checkpoint_dir(run) / MANIFEST_FILE).read_bytes() == before[run]
+        errors[run] = stderr.strip().splitlines()[-1]
+    return errors
 
 
 def edit_manifest(run: Path, **changes) -> None:
@@ -125,40 +161,46 @@ def test_a_corrupt_truncated_or_foreign_checkpoint_is_refused_with_one_line(tiny
     data = bytearray(chunk.read_bytes())
     data[len(data) // 2] ^= 0xFF
     chunk.write_bytes(bytes(data))
-    assert "is corrupt or truncated" in resume_error(run) and chunk.name in resume_error(run)
+    error = resume_error(run)  # the real command line
+    assert "is corrupt or truncated" in error and chunk.name in error
 
+    expected = {}  # folder -> what its refusal must say
     run = copy("state")
     state = checkpoint_dir(run) / load_manifest(run).state_file
     state.write_bytes(state.read_bytes()[:1000])
-    assert "is corrupt or truncated" in resume_error(run)
+    expected[run] = ["is corrupt or truncated"]
     exported = run_module("training.export", str(run), "--out", str(tmp_path / "m"))
     assert exported.returncode == 2 and "is corrupt or truncated" in exported.stderr
     assert not (tmp_path / "m").exists()
 
     run = copy("missing")
     (checkpoint_dir(run) / load_manifest(run).chunks[0].file).unlink()
-    assert "is missing" in resume_error(run)
+    expected[run] = ["is missing"]
 
     run = copy("env")
     edit_manifest(run, env_id="Hopper-v5")
-    assert "written by a Hopper-v5 run, this run is MultiGoal-v0" in resume_error(run)
+    expected[run] = ["written by a Hopper-v5 run, this run is MultiGoal-v0"]
 
     run = copy("shape")
     edit_manifest(run, obs_dim=3)
-    assert "3/2 dims, the env's 2/2" in resume_error(run)
+    expected[run] = ["3/2 dims, the env's 2/2"]
 
     run = copy("versions")
     manifest = json.loads((checkpoint_dir(run) / MANIFEST_FILE).read_text())
     edit_manifest(run, versions=manifest["versions"] | {"mujoco": "2.3.7"})
-    assert "mujoco 2.3.7" in resume_error(run) and "another major version" in resume_error(run)
+    expected[run] = ["mujoco 2.3.7", "another major version"]
 
     run = copy("format")
     edit_manifest(run, format=1)
-    assert "checkpoint format 1" in resume_error(run)
+    expected[run] = ["checkpoint format 1"]
 
     run = copy("json")
     (checkpoint_dir(run) / MANIFEST_FILE).write_text("{not json")
-    assert "is not valid JSON" in resume_error(run)
+    expected[run] = ["is not valid JSON"]
+
+    errors = resume_errors(list(expected))
+    for run, phrases in expected.items():
+        assert all(phrase in errors[run] for phrase in phrases), (run.name, errors[run])
 
 
 def test_transitions_that_differ_from_the_record_are_reported_not_hidden(tiny_run, tmp_path):

@@ -163,7 +163,8 @@ def test_the_echoes_make_the_request_s_model_call_when_asked(model_dir, monkeypa
 
 def test_throughput_bench_and_update_profile_print_their_figures():
     proc = run_module(
-        "tools.train_bench", "--updates", "3", "--steps", "3", "--warmup", "1", "--threads", "1", "--json"
+        "tools.train_bench",
+        *["--updates", "3", "--steps", "3", "--warmup", "1", "--chunks", "2", "--threads", "1", "--json"],
     )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
@@ -183,7 +184,9 @@ def test_throughput_bench_and_update_profile_print_their_figures():
     # The case from the shipped model's trained weights (where subnormals appear) runs by default.
     assert result["subnormals_flushed"] is True
     assert result["trained_weights"].endswith("Hopper-v5") and result["trfp_trained"]["updates_per_s"] > 0
-    profile = run_module("tools.profile_update", "--threads", "1", "--rows", "3")
+    profile = run_module(
+        "tools.profile_update", *["--threads", "1", "--rows", "3", "--warmup", "2", "--updates", "3", "--profiled", "3"]
+    )
     assert profile.returncode == 0, profile.stderr
     assert "aten::" in profile.stdout and "GFLOP/s on 2.20 GFLOP" in profile.stdout
 

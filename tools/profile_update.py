@@ -2,9 +2,10 @@
 
     python -m tools.profile_update [--env Hopper-v5] [--threads 2] [--rows 25] [--precision auto]
 
-Times 100 updates at the paper's sizes on a filled buffer (random transitions), then
-prints torch's profiler table (self CPU time by operator) for 20 more, with the share
-of matrix multiplies and the GFLOP/s they reach.
+After 20 warm-up updates, times 100 updates at the paper's sizes on a filled buffer
+(random transitions), then prints torch's profiler table (self CPU time by operator) for
+20 more, with the share of matrix multiplies and the GFLOP/s they reach (``--warmup``,
+``--updates`` and ``--profiled`` change the counts).
 """
 
 from __future__ import annotations
@@ -33,7 +34,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--rows", type=int, default=25, help="rows of the profiler table")
     p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto", help="as the trainer's flag")
+    p.add_argument("--warmup", type=int, default=20, help="updates before any timing")
+    p.add_argument("--updates", type=int, default=100, help="timed updates")
+    p.add_argument("--profiled", type=int, default=20, help="updates under the profiler")
     args = p.parse_args(argv)
+    if min(args.updates, args.profiled) < 1 or args.warmup < 0:
+        p.error("--updates and --profiled must be 1 or more, --warmup 0 or more")
     flush_subnormals()
     torch.set_num_threads(args.threads)
     precision = resolve_precision(args.precision, torch.device("cpu"))
@@ -44,14 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     agent = TRFPAgent(config, obs_dim, env.action_space.low, env.action_space.high, torch.device("cpu"))
     buffer = ReplayBuffer(100_000, obs_dim, act_dim, torch.device("cpu"))
     fill(buffer, env, 2_000, seed=0)
-    for _ in range(20):
+    for _ in range(args.warmup):
         agent.update(buffer.sample(config.batch_size))
     started = time.perf_counter()
-    for _ in range(100):
+    for _ in range(args.updates):
         agent.update(buffer.sample(config.batch_size))
-    update_ms = (time.perf_counter() - started) / 100 * 1e3
+    update_ms = (time.perf_counter() - started) / args.updates * 1e3
     with profile(activities=[ProfilerActivity.CPU]) as prof:
-        for _ in range(20):
+        for _ in range(args.profiled):
             agent.update(buffer.sample(config.batch_size))
     events = prof.key_averages()
     total_us = sum(e.self_cpu_time_total for e in events)
@@ -60,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     flops = trfp_update_flops(config, obs_dim, act_dim)
     print(
         f"{precision}: update {update_ms:.2f} ms ({1e3 / update_ms:.1f}/s); under the profiler, matmuls are "
-        f"{100 * matmul_us / total_us:.0f}% of self CPU time, {matmul_us / 20 / 1e3:.2f} ms per update, "
-        f"{flops / (matmul_us / 20 / 1e6) / 1e9:.0f} GFLOP/s on {flops / 1e9:.2f} GFLOP"
+        f"{100 * matmul_us / total_us:.0f}% of self CPU time, {matmul_us / args.profiled / 1e3:.2f} ms per update, "
+        f"{flops / (matmul_us / args.profiled / 1e6) / 1e9:.0f} GFLOP/s on {flops / 1e9:.2f} GFLOP"
     )
     return 0
 

@@ -192,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--updates", type=int, default=200, help="timed updates of each algorithm")
     p.add_argument("--steps", type=int, default=200, help="timed whole training steps of each algorithm")
     p.add_argument("--warmup", type=int, default=30)
+    p.add_argument(
+        "--chunks", type=int, default=10, help="alternating chunks of the paired comparison (its median chunk counts)"
+    )
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     p.add_argument(
         "--trained-weights",
@@ -206,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    if min(args.updates, args.steps, args.chunks) < 1 or args.warmup < 0:
+        p.error("--updates, --steps and --chunks must be 1 or more, --warmup 0 or more")
     flushed = False if args.no_flush_subnormals else flush_subnormals()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -220,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     bf16 = bench_trfp(args.env, args.updates, args.steps, args.warmup, precision="bf16")
     trained = bench_trfp(args.env, args.updates, args.steps, args.warmup, weights) if weights else None
     sac = bench_sac(args.env, args.updates, args.steps, args.warmup)
-    paired = interleaved(args.env, args.updates, args.steps, args.warmup)
+    paired = interleaved(args.env, args.updates, args.steps, args.warmup, chunks=args.chunks)
     result = {
         "env": args.env,
         "threads": torch.get_num_threads(),
