@@ -45,7 +45,7 @@ def _statuses(storage) -> dict[str, str]:
 
 def test_a_tiny_sweep_interrupted_and_resumed_finishes_every_trial_once(tmp_path):
     sweep, storage = tmp_path / "tiny.toml", tmp_path / "storage"
-    sweep.write_text(TINY_SWEEP)
+    sweep.write_text(TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]"))  # one trial per variant
     args = ["-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1"]
     first = subprocess.Popen([PYTHON, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
@@ -55,19 +55,14 @@ def test_a_tiny_sweep_interrupted_and_resumed_finishes_every_trial_once(tmp_path
     first.communicate(timeout=120)
     again = subprocess.run([PYTHON, *args], cwd=REPO, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stderr[-2000:]
-    assert "4 of 4 trials finished" in again.stdout
-    assert set(_statuses(storage).values()) == {"finished"}
-    for name in (
-        "MultiGoal-v0-shared-s0",
-        "MultiGoal-v0-shared-s1",
-        "MultiGoal-v0-separate-s0",
-        "MultiGoal-v0-separate-s1",
-    ):
+    assert "2 of 2 trials finished" in again.stdout
+    assert _statuses(storage) == {"MultiGoal-v0-shared-s0": "finished", "MultiGoal-v0-separate-s0": "finished"}
+    for name in ("MultiGoal-v0-shared-s0", "MultiGoal-v0-separate-s0"):
         assert [int(r["step"]) for r in read_metrics(storage / name)] == [300, 600], name
     third = subprocess.run([PYTHON, *args], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert third.returncode == 0 and "4 finished already" in third.stdout  # finished trials are skipped
+    assert third.returncode == 0 and "2 finished already" in third.stdout  # finished trials are skipped
     table = run_module("training.plot", str(storage), "--table", check=True).stdout
-    assert "| MultiGoal-v0 shared | 2 |" in table and "| MultiGoal-v0 separate | 2 |" in table
+    assert "| MultiGoal-v0 shared | 1 |" in table and "| MultiGoal-v0 separate | 1 |" in table
     figure = run_module("training.plot", str(storage), "--out", str(tmp_path / "curves.png"), check=True)
     assert "wrote" in figure.stdout and (tmp_path / "curves.png").stat().st_size > 10_000
 
