@@ -199,8 +199,8 @@ def card_fingerprint(folder: Path | str) -> str:
     """sha256 of a folder's ``model.json``, which itself holds the sha256 of each ONNX file."""
     try:
         return hashlib.sha256((Path(folder) / CARD_FILE).read_bytes()).hexdigest()
-    except OSError as exc:
-        raise ModelFolderError(f"{folder}: cannot read {CARD_FILE} ({exc})") from None
+    except OSError as exc:  # strerror: the reason without the server's path
+        raise ModelFolderError(f"{folder}: cannot read {CARD_FILE} ({exc.strerror or type(exc).__name__})") from None
 
 
 def read_card(folder: Path | str) -> ModelCard:
@@ -213,8 +213,9 @@ def _card_bytes(folder: Path) -> bytes:
         return (folder / CARD_FILE).read_bytes()
     except FileNotFoundError:
         raise ModelFolderError(f"{folder}: no {CARD_FILE}") from None
-    except OSError as exc:
-        raise ModelFolderError(f"{folder}: {CARD_FILE} is not readable JSON ({exc})") from None
+    except OSError as exc:  # strerror: the reason without the server's path
+        reason = exc.strerror or type(exc).__name__
+        raise ModelFolderError(f"{folder}: {CARD_FILE} is not readable ({reason})") from None
 
 
 def _parse_card(folder: Path, data: bytes) -> ModelCard:

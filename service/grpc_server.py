@@ -51,6 +51,10 @@ GRPC_STATUS: dict[type[ServiceError], grpc.StatusCode] = {
 }
 # Open without the key, as the HTTP health routes are.
 HEALTH_METHODS = frozenset({"ServerLive", "ServerReady"})
+# The route label of a refused call: one of the service's method paths, or this one for
+# any other path a client sends (a label per client-chosen path would grow without bound).
+UNMATCHED_ROUTE = "unmatched"
+KNOWN_PATHS = frozenset(method_path(name) for name in oip.METHODS)
 # As uvicorn's --limit-concurrency in the image: RPCs past it get RESOURCE_EXHAUSTED.
 MAX_CONCURRENT_RPCS = 512
 # Request parameters: name -> the InferParameter field it must use.
@@ -316,7 +320,8 @@ class KeyGate(grpc.aio.ServerInterceptor):
             return await continuation(details)
         if key_matches(self.api_key, *metadata_key(details.invocation_metadata)):
             return await continuation(details)
-        REQUESTS.labels(details.method, grpc.StatusCode.UNAUTHENTICATED.name).inc()
+        route = details.method if details.method in KNOWN_PATHS else UNMATCHED_ROUTE
+        REQUESTS.labels(route, grpc.StatusCode.UNAUTHENTICATED.name).inc()
 
         async def refuse(_request: bytes, context: grpc.aio.ServicerContext):
             await context.abort(

@@ -45,8 +45,10 @@ class BodyLimit:
             return await self.app(scope, receive, send)
         limit = self.limit()
         for name, value in scope.get("headers", []):
-            if name == b"content-length" and value.isdigit() and int(value) > limit:
-                return await _reject(send, 413, BodyTooLarge(limit).detail)
+            if name == b"content-length" and value.isdigit():
+                digits = value.lstrip(b"0")  # int() refuses a string of over 4300 digits
+                if len(digits) > 18 or int(digits or b"0") > limit:
+                    return await _reject(send, 413, BodyTooLarge(limit).detail)
         received = 0
 
         async def counted():

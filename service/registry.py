@@ -104,7 +104,10 @@ class ModelRegistry:
                 if old is not None:  # caught mid-copy: the loaded version keeps serving
                     models[name] = old
                 continue
-            reason = self._refusal(folder)
+            try:
+                reason = self._refusal(folder)
+            except (OSError, RuntimeError) as exc:  # a symlink loop, a folder gone or unreadable
+                reason = f"cannot inspect the folder ({type(exc).__name__})"
             if reason is None:
                 try:
                     fingerprint = card_fingerprint(folder)

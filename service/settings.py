@@ -95,4 +95,7 @@ class Settings(BaseSettings):
         # unset variable does that): refuse it; leave the variable unset to run without a key.
         if key is not None and not key.get_secret_value().strip():
             raise ValueError("is empty; set a key, or leave TRFP_API_KEY unset to run without one")
+        # HTTP headers carry it as bytes: a non-ASCII key would never match what clients send.
+        if key is not None and not (key.get_secret_value().isascii() and key.get_secret_value().isprintable()):
+            raise ValueError("must be printable ASCII (it travels in an HTTP header)")
         return key

@@ -207,7 +207,7 @@ def test_the_key_is_checked_before_the_message_is_read(model_dir):
     port = free_port()
     target = f"127.0.0.1:{port}"
     with serve(model_dir, TRFP_GRPC_PORT=str(port), TRFP_API_KEY="sekret", TRFP_MAX_WORK="1000",
-               TRFP_MAX_BODY_BYTES="4096"):  # fmt: skip
+               TRFP_MAX_BODY_BYTES="4096") as url:  # fmt: skip
         assert call(target, "ServerLive", oip.ServerLiveRequest()).live  # health: open
         assert call(target, "ServerReady", oip.ServerReadyRequest()).ready
         for method, request in (
@@ -222,7 +222,14 @@ def test_the_key_is_checked_before_the_message_is_read(model_dir):
         with grpc.insecure_channel(target) as channel, pytest.raises(grpc.RpcError) as caught:
             channel.unary_unary(method_path("ModelInfer"))(b"\xff\xff junk", timeout=10)
         assert caught.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        # Paths a client makes up are counted under one label, not one series each.
+        with grpc.insecure_channel(target) as channel:
+            for junk in ("/x/aaaa", "/x/bbbb"):
+                with pytest.raises(grpc.RpcError):
+                    channel.unary_unary(junk)(b"", timeout=10)
         key = (("x-api-key", "sekret"),)
+        metrics = httpx.get(f"{url}/metrics", headers={"x-api-key": "sekret"}).text
+        assert "/x/" not in metrics and 'route="unmatched",status="UNAUTHENTICATED"} 2.0' in metrics
         assert call(target, "ModelInfer", infer_request(), metadata=key).model_name == MODEL
         assert call(target, "ModelInfer", infer_request(), metadata=(("authorization", "Bearer sekret"),)).outputs
         # The work limit and the message size limit.

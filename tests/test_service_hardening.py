@@ -65,6 +65,30 @@ def test_a_chunked_body_with_a_small_content_length_is_counted(model_dir, parser
 # -- Work before the key: the key is checked before a byte of the body is read.
 
 
+def _http_scope(app, path: str, headers: list[tuple[bytes, bytes]], method: str = "POST") -> dict:
+    return {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
+        "path": path, "raw_path": path.encode(), "query_string": b"", "headers": headers,
+        "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "app": app,
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(("length", "status"), [(b"0" * 5000 + b"0", 200), (b"9" * 5000, 413), (b"0" * 30 + b"7", 200)])
+def test_a_content_length_of_thousands_of_digits_is_a_length_not_a_500(model_dir, monkeypatch, length, status):
+    # int() refuses a string of more than 4300 digits: the length is read without it.
+    app = _app(monkeypatch, model_dir, TRFP_API_KEY="k")
+    sent = []
+
+    async def receive():
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message):
+        sent.append(message)
+
+    asyncio.run(app(_http_scope(app, "/healthz", [(b"content-length", length)], method="GET"), receive, send))
+    assert sent[0]["status"] == status, sent
+
+
 def test_the_key_is_checked_before_the_body_is_read(model_dir, monkeypatch):
     app = _app(monkeypatch, model_dir, TRFP_API_KEY="k")
     reads, sent = [], []
@@ -120,6 +144,8 @@ def test_an_empty_key_is_refused_and_no_key_is_logged(model_dir, monkeypatch, ca
         Settings(api_key="")
     with pytest.raises(ValidationError, match="empty"):
         Settings(api_key="   ")
+    with pytest.raises(ValidationError, match="printable ASCII"):
+        Settings(api_key="clé")  # clients send header bytes: it could never match
     proc = subprocess.run(
         [sys.executable, "-m", "uvicorn", "service.app:app", "--port", "0"],
         cwd=REPO,
@@ -279,6 +305,16 @@ def test_bad_cards_are_refused_at_load_with_the_reason(model_dir, monkeypatch, t
         assert "symlink" in refused["linked"]
 
 
+def test_a_folder_that_cannot_be_inspected_is_refused_and_the_others_load(model_dir, monkeypatch):
+    shutil.copytree(model_dir / MODEL, model_dir / "looped")
+    (model_dir / "looped" / "loop").symlink_to("loop")  # resolving it raises RuntimeError
+    with TestClient(_app(monkeypatch, model_dir)) as c:
+        listing = c.get("/models").json()
+        assert [m["name"] for m in listing["models"]] == [MODEL]
+        assert listing["refused"]["looped"] == "cannot inspect the folder (RuntimeError)"
+        assert c.post("/models/reload").status_code == 200
+
+
 # -- Non-finite outputs are an error the client sees, naming the row.
 
 
@@ -298,10 +334,13 @@ def test_non_finite_actions_are_a_422_naming_the_observation(client):
 def test_no_response_shows_a_server_path_or_the_training_command(model_dir, monkeypatch):
     (model_dir / "broken").mkdir()
     (model_dir / "broken" / "model.json").write_text("{")
+    (model_dir / "card-a-folder").mkdir()
+    (model_dir / "card-a-folder" / "model.json").mkdir()  # reading it: IsADirectoryError, with its path
     with TestClient(_app(monkeypatch, model_dir)) as c:
         listing = c.get("/models")
         card = c.get(f"/models/{MODEL}").json()
     assert str(model_dir) not in listing.text and "broken" in listing.json()["refused"]
+    assert "Is a directory" in listing.json()["refused"]["card-a-folder"]
     assert "command" not in card["training"] and "python -m training.train" not in listing.text
 
 

@@ -108,6 +108,14 @@ def _binary_body(header: dict, payload: bytes) -> tuple[bytes, dict]:
             "within the body",
         ),
         ({"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}}, b"\0" * 8, "ten", "byte count"),
+        # '²' passes str.isdigit, and int() refuses over 4300 digits: neither may be a 500.
+        (
+            {"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}},
+            b"\0" * 8,
+            b"\xb2",
+            "byte count",
+        ),
+        ({"shape": [1, 2], "datatype": "FP32", "parameters": {"binary_data_size": 8}}, b"\0" * 8, "9" * 5000, "byte"),
         (
             {"shape": [1, 2], "datatype": "FP64", "parameters": {"binary_data_size": 8}},
             b"\0" * 8,

@@ -16,6 +16,7 @@ without a content type.
 from __future__ import annotations
 
 import json
+import re
 from typing import Literal
 
 from fastapi import APIRouter, Request
@@ -138,7 +139,8 @@ def parse_infer_request(raw: bytes, header_length: str | None) -> tuple[InferReq
     """The JSON request and, with the binary data extension, the one input's raw bytes."""
     binary = None
     if header_length is not None:
-        if not header_length.strip().isdigit() or int(header_length) > len(raw):
+        # ASCII digits only (str.isdigit also takes '²'), and few enough for int().
+        if not re.fullmatch(r"[0-9]{1,18}", header_length.strip()) or int(header_length) > len(raw):
             message = f"Inference-Header-Content-Length {header_length!r} must be a byte count within the body"
             raise InvalidInput(message, "inference-header-content-length")
         raw, binary = raw[: int(header_length)], raw[int(header_length) :]
