@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import defaultdict, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,7 @@ async def run_policy(
     inline_max_work: int = INLINE_MAX_WORK,
     heavy: asyncio.Semaphore | None = None,
     work: int | None = None,
+    wanted: Callable[[], bool] | None = None,
 ) -> Actions:
     """``policy.act_with_noise``: inline when small (returns without suspending), else in a
     worker thread (ONNX Runtime releases the GIL: the event loop keeps accepting requests).
@@ -54,6 +56,9 @@ async def run_policy(
     ``heavy`` bounds the worker-thread calls running at once. A call holds its slot until
     its thread is done, even when the request waiting for it was dropped at its deadline
     (a running ONNX Runtime call cannot be stopped), so dropped work never piles up.
+    ``wanted`` is asked once the slot is taken: a call nobody waits for any more (its
+    requests dropped at their deadline while it queued for the slot) raises ``Abandoned``
+    instead of running.
     """
     if work is None:
         work = call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic)
@@ -63,6 +68,9 @@ async def run_policy(
     if heavy is None:
         return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
     await heavy.acquire()
+    if wanted is not None and not wanted():
+        heavy.release()
+        raise Abandoned
     try:
         future = loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
     except BaseException:
@@ -70,6 +78,10 @@ async def run_policy(
         raise
     future.add_done_callback(lambda _done: heavy.release())
     return await asyncio.shield(future)
+
+
+class Abandoned(Exception):
+    """A queued call whose requests were all dropped at their deadline before it ran."""
 
 
 @dataclass
@@ -90,6 +102,7 @@ class Batcher:
         self._queues: dict[tuple, deque[_Pending]] = defaultdict(deque)
         self._running: set[tuple] = set()
         self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
+        self.abandoned = 0  # calls not made: every request of them dropped at its deadline
 
     async def act(
         self,
@@ -138,16 +151,26 @@ class Batcher:
             while queue:
                 group, rows = [], 0
                 while queue and (not group or rows + len(queue[0].obs) <= self.max_rows):
-                    group.append(queue.popleft())
-                    rows += len(group[-1].obs)
+                    pending = queue.popleft()
+                    if pending.future.done():  # dropped at its deadline while it queued: no work for it
+                        continue
+                    group.append(pending)
+                    rows += len(pending.obs)
+                if not group:
+                    continue
                 obs = np.concatenate([p.obs for p in group])
                 u0 = np.concatenate([p.u0 for p in group])
                 eps = np.concatenate([p.eps for p in group], axis=1)
                 self.calls += 1
                 try:
                     result = await run_policy(
-                        policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy
-                    )
+                        policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy,
+                        wanted=lambda group=group: not all(p.future.done() for p in group),
+                    )  # fmt: skip
+                except Abandoned:
+                    self.calls -= 1  # counted above, never made
+                    self.abandoned += 1
+                    continue
                 except Exception as exc:  # hand the failure to every waiting request
                     for p in group:
                         if not p.future.done():

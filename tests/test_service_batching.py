@@ -45,6 +45,52 @@ def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(determ
         np.testing.assert_allclose(merged.actions, policy.act(obs, 2, 3, deterministic, seed).actions, atol=1e-6)
 
 
+def test_requests_dropped_at_their_deadline_cost_no_call():
+    import asyncio
+
+    from model_format.runtime import OnnxPolicy
+    from service.batching import Batcher
+
+    policy = OnnxPolicy(SERVED_MODEL)
+    made = []
+    real = policy.act_with_noise
+    policy.act_with_noise = lambda *args: made.append(len(args[0])) or real(*args)
+    obs = np.zeros((1, 2), np.float32)
+
+    async def scenario():
+        batcher = Batcher(max_rows=16, inline_max_work=0)
+        batcher.heavy = asyncio.Semaphore(1)
+        await batcher.heavy.acquire()  # a heavy call of another request holds the only slot
+        first = asyncio.create_task(batcher.act(policy, obs, 1, 4, True, 0))  # waits for the slot
+        queued = [asyncio.create_task(batcher.act(policy, obs, 1, 4, True, i)) for i in (1, 2)]
+        await asyncio.sleep(0.01)
+        first.cancel()  # its deadline: the queued two are drained as one call, which waits for the slot
+        await asyncio.sleep(0.01)
+        for task in queued:
+            task.cancel()  # their deadline too, before the slot frees
+        await asyncio.sleep(0.01)
+        batcher.heavy.release()
+        await asyncio.sleep(0.05)
+        late = [asyncio.create_task(batcher.act(policy, obs, 1, 4, True, 9))]
+        # and requests dropped while they were queued are skipped when the queue drains
+        await batcher.heavy.acquire()
+        blocked = asyncio.create_task(batcher.act(policy, obs, 1, 4, True, 3))
+        waiting = [asyncio.create_task(batcher.act(policy, obs, 1, 4, True, i)) for i in (4, 5)]
+        await asyncio.sleep(0.01)
+        for task in waiting:
+            task.cancel()
+        await asyncio.sleep(0.01)
+        batcher.heavy.release()
+        result = await blocked
+        return batcher, await asyncio.gather(*late), result
+
+    batcher, late, result = asyncio.run(scenario())
+    assert batcher.abandoned == 1  # the queued pair: nobody waited for it once it got the slot
+    assert made == [1, 1]  # the late request and the blocked one: no call for a dropped request
+    np.testing.assert_allclose(result.actions, policy.act(obs, 1, 4, True, 3).actions, atol=1e-6)
+    assert late[0].actions.shape == (1, 2)
+
+
 def test_batcher_max_wait_gathers_small_requests_into_one_call():
     import asyncio
 
