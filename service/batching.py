@@ -32,6 +32,13 @@ from model_format.runtime import Actions, OnnxPolicy
 INLINE_MAX_WORK = 64
 
 
+def runs_inline(work: int, deterministic: bool, inline_max_work: int = INLINE_MAX_WORK) -> bool:
+    """Whether a call runs on the event loop: a small deterministic one, which is one
+    ``policy.onnx`` call. A stochastic sample is one call per step (``actor.onnx``), each
+    with its own overhead: even a small one would hold the loop for milliseconds."""
+    return deterministic and work <= inline_max_work
+
+
 def call_work(policy: OnnxPolicy, rows: int, steps: int, candidates: int, deterministic: bool) -> int:
     """Actor evaluations of one call, rows x candidates counted."""
     return rows * candidates * actor_evaluations(policy.plan(steps, deterministic))
@@ -62,7 +69,7 @@ async def run_policy(
     """
     if work is None:
         work = call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic)
-    if work <= inline_max_work:
+    if runs_inline(work, deterministic, inline_max_work):
         return policy.act_with_noise(obs, u0, eps, steps, deterministic)
     loop = asyncio.get_running_loop()
     if heavy is None:

@@ -19,7 +19,7 @@ import numpy as np
 
 from model_format.runtime import Actions, OnnxPolicy
 from service.auth import key_matches
-from service.batching import INLINE_MAX_WORK, Batcher, call_work, run_policy
+from service.batching import Batcher, call_work, run_policy, runs_inline
 from service.errors import ClientGone, DeadlineExceeded, InvalidInput, OverLimit, Unauthenticated, UnknownModel
 from service.metrics import BATCH, NFE
 from service.registry import ModelRegistry
@@ -123,7 +123,7 @@ class ActingCore:
                 f"candidate); the limit is {self.settings.max_work} (TRFP_MAX_WORK): send fewer observations, "
                 "steps or candidates"
             )
-        if work <= INLINE_MAX_WORK:
+        if runs_inline(work, deterministic):
             # A small call runs on the event loop and returns at once: no disconnect check and
             # no deadline task for it (wait_for would cost a task and a loop turn).
             result = await self._compute(policy, obs, steps, candidates, deterministic, seed, work)

@@ -45,6 +45,27 @@ def test_batcher_merges_concurrent_calls_and_returns_each_its_own_actions(determ
         np.testing.assert_allclose(merged.actions, policy.act(obs, 2, 3, deterministic, seed).actions, atol=1e-6)
 
 
+def test_only_small_deterministic_calls_run_on_the_event_loop():
+    # A stochastic sample is one ONNX Runtime call per step: even a small one would hold
+    # the loop (and health checks) for milliseconds, so it goes to a worker thread.
+    import asyncio
+    import threading
+
+    from model_format.runtime import OnnxPolicy
+    from service.batching import INLINE_MAX_WORK, Batcher, runs_inline
+
+    assert runs_inline(INLINE_MAX_WORK, True) and not runs_inline(INLINE_MAX_WORK + 1, True)
+    assert not runs_inline(1, False)
+    policy = OnnxPolicy(SERVED_MODEL)
+    threads = []
+    real = policy.act_with_noise
+    policy.act_with_noise = lambda *args: threads.append(threading.current_thread()) or real(*args)
+    obs = np.zeros((1, 2), np.float32)
+    for deterministic in (True, False):
+        asyncio.run(Batcher(max_rows=16).act(policy, obs, 1, 1, deterministic, 0))
+    assert threads[0] is threading.main_thread() and threads[1] is not threading.main_thread()
+
+
 def test_requests_dropped_at_their_deadline_cost_no_call():
     import asyncio
 
