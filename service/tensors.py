@@ -34,27 +34,35 @@ FP32_MAX = float(np.finfo(np.float32).max)
 FIELD = "inputs.0"
 
 
-def flat_numbers(data: list, limit: int) -> list[float]:
-    """``data`` flattened, each value checked to be a JSON number (no string, no boolean) that
-    a float64 holds; at most ``limit`` values are looked at."""
+def _number(value) -> float:
+    """A JSON number (no string, no boolean) that a float64 holds."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InvalidInput(f"data must be numbers only, got {type(value).__name__} {value!r:.40}", f"{FIELD}.data")
+    if isinstance(value, int) and abs(value) > FP32_MAX:
+        raise InvalidInput(f"an integer of {len(str(abs(value)))} digits is out of range", f"{FIELD}.data")
+    return float(value)
+
+
+def flat_numbers(data: list, shape: Sequence[int], limit: int) -> list[float]:
+    """``data`` as a flat list of numbers: flat already (row-major), or nested exactly as
+    ``shape`` [B, obs_dim] says (B lists of obs_dim numbers). Nesting that contradicts the
+    shape (rows transposed, ragged, deeper) is refused, not flattened into other
+    observations; at most ``limit`` values are looked at."""
+    if len(data) > limit:
+        raise OverLimit(f"data holds more than the {limit} values a request may carry", f"{FIELD}.data")
+    if not any(isinstance(value, list) for value in data):
+        return [_number(value) for value in data]
+    rows, width = (shape[0], shape[1]) if len(shape) == 2 else (None, None)
+    if rows is None or len(data) != rows:
+        raise InvalidInput(
+            f"nested data must be one list per row of the shape {list(shape)}, got {len(data)} entries", f"{FIELD}.data"
+        )
     out: list[float] = []
-    stack = [iter(data)]
-    while stack:
-        for value in stack[-1]:
-            if isinstance(value, list):
-                stack.append(iter(value))
-                break
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise InvalidInput(
-                    f"data must be numbers only, got {type(value).__name__} {value!r:.40}", f"{FIELD}.data"
-                )
-            if isinstance(value, int) and abs(value) > FP32_MAX:
-                raise InvalidInput(f"an integer of {len(str(abs(value)))} digits is out of range", f"{FIELD}.data")
-            out.append(float(value))
-            if len(out) > limit:
-                raise OverLimit(f"data holds more than the {limit} values a request may carry", f"{FIELD}.data")
-        else:
-            stack.pop()
+    for i, row in enumerate(data):
+        if not isinstance(row, list) or len(row) != width:
+            got = f"{len(row)} entries" if isinstance(row, list) else type(row).__name__
+            raise InvalidInput(f"row {i} of the data must be a list of {width} numbers, got {got}", f"{FIELD}.data")
+        out.extend(_number(value) for value in row)
     return out
 
 
@@ -99,7 +107,7 @@ def tensor_observations(
     elif typed is not None:
         values = np.asarray(typed, dtype=TYPED[datatype])
     elif data is not None:
-        values = np.asarray(flat_numbers(data, limit), dtype=np.float64)
+        values = np.asarray(flat_numbers(data, shape, limit), dtype=np.float64)
     else:
         raise InvalidInput("give the tensor's data, or its bytes with parameters.binary_data_size", f"{FIELD}.data")
     if values.size != size:

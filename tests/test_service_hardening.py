@@ -178,12 +178,32 @@ def test_compose_never_passes_an_empty_key():
         ({"shape": [1, 2], "datatype": "FP32", "data": [1e39, 0]}, 422, "float32"),
         ({"shape": [1, 2], "datatype": "INT64", "data": [1, 0]}, 422, "datatype"),
         ({"shape": [1, 2, 3, 4, 5, 6, 7, 8, 9], "datatype": "FP32", "data": [0]}, 422, "shape"),
+        # Nesting must be the shape's, never flattened into other observations.
+        ({"shape": [3, 2], "datatype": "FP32", "data": [[1, 2, 3], [4, 5, 6]]}, 422, "one list per row"),
+        ({"shape": [2, 2], "datatype": "FP32", "data": [[1, 2], [3]]}, 422, "row 1"),
+        ({"shape": [1, 2], "datatype": "FP32", "data": [[[1, 2]]]}, 422, "row 0"),
+        ({"shape": [1, 2], "datatype": "FP32", "data": [[1], [2]]}, 422, "one list per row"),
+        ({"shape": [2], "datatype": "FP32", "data": [[1, 2]]}, 422, "one list per row"),
+        ({"shape": [1, 2], "datatype": "FP32", "data": [[1, [2]]]}, 422, "numbers only"),
+        # Thousands of empty lists are refused by their count, not walked.
+        ({"shape": [1, 2], "datatype": "FP32", "data": [[]] * 3000 + [[0, 0]]}, 422, "values a request"),
     ],
 )
 def test_bad_oip_tensors_get_a_4xx(client, tensor, status, words):
     body = {"inputs": [{"name": "observation", **tensor}]}
     r = client.post(f"/v2/models/{MODEL}/infer", json=body)
-    assert r.status_code == status and words in r.json()["error"], r.text
+    assert r.status_code == status and words in r.json()["error"], r.text[:500]
+
+
+def test_oip_data_flat_or_nested_as_its_shape_gives_the_same_actions(client):
+    rows = [[0.1, -0.2], [0.3, 0.4]]
+    answers = [
+        client.post(f"/v2/models/{MODEL}/infer", json={"inputs": [{"name": "observation", "shape": [2, 2],
+                    "datatype": "FP32", "data": data}], "parameters": {"seed": 3}})
+        for data in (rows, [v for row in rows for v in row])
+    ]  # fmt: skip
+    assert [r.status_code for r in answers] == [200, 200]
+    assert answers[0].json()["outputs"] == answers[1].json()["outputs"]
 
 
 # -- Unbounded work: a work limit, a deadline, and heavy work bounded.
