@@ -20,7 +20,15 @@ import numpy as np
 from model_format.runtime import Actions, OnnxPolicy
 from service.auth import key_matches
 from service.batching import Batcher, call_work, run_policy, runs_inline
-from service.errors import ClientGone, DeadlineExceeded, InvalidInput, OverLimit, Unauthenticated, UnknownModel
+from service.errors import (
+    ClientGone,
+    DeadlineExceeded,
+    InvalidInput,
+    OverLimit,
+    Unauthenticated,
+    UnknownModel,
+    shown,
+)
 from service.metrics import BATCH, NFE
 from service.registry import ModelRegistry
 from service.settings import Settings
@@ -79,7 +87,7 @@ class ActingCore:
         policy = models.get(name) if name is not None else None
         if policy is None:
             loaded = ", ".join(sorted(models)) or "none"
-            raise UnknownModel(f"unknown model {name!r}; loaded: {loaded}")
+            raise UnknownModel(f"unknown model {shown(name)}; loaded: {loaded}")
         return name, policy
 
     def sampler_settings(self, policy: OnnxPolicy, steps: int | None, candidates: int | None) -> tuple[int, int]:

@@ -6,6 +6,15 @@ place that maps them to HTTP status codes (``service.app`` installs the handlers
 
 from __future__ import annotations
 
+SHOWN_CHARS = 64
+
+
+def shown(value: object) -> str:
+    """A client-sent value as an error message quotes it: its repr, cut at ``SHOWN_CHARS``
+    characters (a 20 KB model name echoed whole would overflow gRPC's metadata limit)."""
+    text = value if isinstance(value, str) else str(value)
+    return repr(text[:SHOWN_CHARS]) + ("..." if len(text) > SHOWN_CHARS else "")
+
 
 class ServiceError(Exception):
     """A refused request; ``field`` names the part of the request at fault, if one is."""

@@ -26,6 +26,7 @@ from protocol import SERVICE_NAME, method_path, oip
 from service.auth import is_public, key_matches
 from service.core import Acted, ActingCore
 from service.errors import (
+    SHOWN_CHARS,
     ClientGone,
     DeadlineExceeded,
     InvalidInput,
@@ -34,6 +35,7 @@ from service.errors import (
     Unauthenticated,
     UnknownModel,
     UnsupportedMediaType,
+    shown,
 )
 from service.metrics import REQUESTS, observe_request
 from service.tensors import MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
@@ -85,7 +87,8 @@ def sampler_parameters(parameters) -> dict:
     for name, param in parameters.items():
         kind = PARAMETERS.get(name)
         if kind is None:
-            raise InvalidInput(f"unknown parameter {name!r}; trfp reads {', '.join(PARAMETERS)}", f"parameters.{name}")
+            message = f"unknown parameter {shown(name)}; trfp reads {', '.join(PARAMETERS)}"
+            raise InvalidInput(message, f"parameters.{name[:SHOWN_CHARS]}")
         given = param.WhichOneof("parameter_choice")
         if kind == "bool":
             if given != "bool_param":
@@ -153,7 +156,7 @@ def requested_outputs(request) -> tuple[str, ...]:
     names: list[str] = []
     for i, out in enumerate(request.outputs):
         if out.name not in OUTPUT_NAMES or out.name in names:
-            message = f"outputs are {' and '.join(OUTPUT_NAMES)}, each once; got {out.name!r}"
+            message = f"outputs are {' and '.join(OUTPUT_NAMES)}, each once; got {shown(out.name)}"
             raise InvalidInput(message, f"outputs.{i}.name")
         if out.parameters:
             raise InvalidInput("trfp's outputs take no parameters", f"outputs.{i}.parameters")
@@ -254,7 +257,7 @@ class InferenceServicer:
     @staticmethod
     def _check_version(name: str, version: str, field: str) -> None:
         if version not in ("", MODEL_VERSION):
-            raise UnknownModel(f"model {name} has only version {MODEL_VERSION}, got {version!r}", field)
+            raise UnknownModel(f"model {name} has only version {MODEL_VERSION}, got {shown(version)}", field)
 
 
 class Undecodable:

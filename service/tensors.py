@@ -16,7 +16,7 @@ import numpy as np
 
 from model_format.runtime import OnnxPolicy
 from service.core import check_batch_size, check_width
-from service.errors import InvalidInput, OverLimit
+from service.errors import InvalidInput, OverLimit, shown
 from service.settings import Settings
 
 INPUT_NAME = "observation"
@@ -85,10 +85,10 @@ def tensor_observations(
     binary bytes must be exactly what the shape needs; FP32 values must fit a float32.
     """
     if name != INPUT_NAME:
-        raise InvalidInput(f"the input is named {INPUT_NAME!r}, got {name!r}", f"{FIELD}.name")
+        raise InvalidInput(f"the input is named {INPUT_NAME!r}, got {shown(name)}", f"{FIELD}.name")
     dtype = DATATYPES.get(datatype)
     if dtype is None:
-        raise InvalidInput(f"datatype must be FP32 or FP64, got {datatype!r}", f"{FIELD}.datatype")
+        raise InvalidInput(f"datatype must be FP32 or FP64, got {shown(datatype)}", f"{FIELD}.datatype")
     shape = list(shape)
     if len(shape) not in (1, 2) or min(shape) < 0 or max(shape) > MAX_SHAPE_ENTRY:
         raise InvalidInput(

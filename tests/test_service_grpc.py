@@ -130,6 +130,9 @@ def _with(**changes):
 BAD = [
     (_with(model_name="nope"), "NOT_FOUND", "unknown model 'nope'"),
     (_with(model_version="7"), "NOT_FOUND", "only version 1"),
+    # A client's string echoed whole would overflow gRPC's 16 KB metadata limit.
+    (_with(model_name="x" * 20_000), "NOT_FOUND", "unknown model '" + "x" * 64 + "'..."),
+    (_with(model_version="v" * 20_000), "NOT_FOUND", "got '" + "v" * 64 + "'..."),
     (_with(tensor={"name": "obs"}), "INVALID_ARGUMENT", "inputs.0.name"),
     (_with(tensor={"datatype": "INT32"}), "INVALID_ARGUMENT", "FP32 or FP64"),
     (_with(tensor={"shape": [3, 3]}), "INVALID_ARGUMENT", "needs 36 bytes"),

@@ -21,7 +21,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from model_format.runtime import OnnxPolicy
 from service.core import Acted, ActingCore, check_batch_size, check_width
-from service.errors import InvalidInput, UnsupportedMediaType
+from service.errors import InvalidInput, UnsupportedMediaType, shown
 from service.routes import Core
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
 from service.settings import Settings
@@ -84,7 +84,7 @@ def shape_header(value: str, obs_dim: int) -> tuple[int, int]:
     try:
         rows, cols = (int(part) for part in value.split(","))
     except ValueError:
-        raise InvalidInput(f"expected 'B,{obs_dim}' (two integers), got {value!r}", "x-trfp-shape") from None
+        raise InvalidInput(f"expected 'B,{obs_dim}' (two integers), got {shown(value)}", "x-trfp-shape") from None
     return rows, cols
 
 
@@ -239,7 +239,7 @@ async def answer_raw(
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if content_type != RAW_TYPE:
             raise UnsupportedMediaType(
-                f"send the observations as {RAW_TYPE} (little-endian float32), got {content_type!r}"
+                f"send the observations as {RAW_TYPE} (little-endian float32), got {shown(content_type)}"
             )
         return raw_observations(policy, core.settings, body, request.headers.get("x-trfp-shape"))
 

@@ -25,7 +25,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
 
 from model_format.version import VERSION
-from service.errors import InvalidInput
+from service.errors import InvalidInput, shown
 from service.routes import Core
 from service.schemas import ErrorBody, inline_refs
 from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
@@ -141,7 +141,7 @@ def parse_infer_request(raw: bytes, header_length: str | None) -> tuple[InferReq
     if header_length is not None:
         # ASCII digits only (str.isdigit also takes '²'), and few enough for int().
         if not re.fullmatch(r"[0-9]{1,18}", header_length.strip()) or int(header_length) > len(raw):
-            message = f"Inference-Header-Content-Length {header_length!r} must be a byte count within the body"
+            message = f"Inference-Header-Content-Length {shown(header_length)} must be a byte count within the body"
             raise InvalidInput(message, "inference-header-content-length")
         raw, binary = raw[: int(header_length)], raw[int(header_length) :]
     try:
