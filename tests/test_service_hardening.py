@@ -195,6 +195,18 @@ def test_bad_oip_tensors_get_a_4xx(client, tensor, status, words):
     assert r.status_code == status and words in r.json()["error"], r.text[:500]
 
 
+def test_act_and_reload_take_json_or_no_content_type_only(client):
+    # text/plain and forms are what a web page may POST cross-site without a preflight.
+    body = json.dumps({"observation": [0.0, 0.0]})
+    for content_type in ("text/plain", "application/x-www-form-urlencoded", "multipart/form-data; boundary=x"):
+        r = client.post("/act", content=body, headers={"content-type": content_type})
+        assert r.status_code == 415 and "application/json" in r.json()["error"], r.text
+        assert client.post("/models/reload", content=b"a=b", headers={"content-type": content_type}).status_code == 415
+    for headers in ({"content-type": "application/json; charset=utf-8"}, {"content-type": "Application/JSON"}, {}):
+        assert client.post("/act", content=body, headers=headers).status_code == 200, headers
+    assert client.post("/models/reload").status_code == 200
+
+
 def test_oip_data_flat_or_nested_as_its_shape_gives_the_same_actions(client):
     rows = [[0.1, -0.2], [0.3, 0.4]]
     answers = [

@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from service.core import ActingCore
+from service.errors import UnsupportedMediaType, shown
 
 
 async def acting_core(request: Request) -> ActingCore:
@@ -16,3 +17,12 @@ async def acting_core(request: Request) -> ActingCore:
 
 
 Core = Annotated[ActingCore, Depends(acting_core)]
+
+
+def require_json_or_none(request: Request) -> None:
+    """415 unless the request has no content type or ``application/json``: a web page can
+    send a cross-site POST without asking first only as text/plain, a form or multipart,
+    so refusing those keeps any page the operator opens from acting or reloading."""
+    content_type = request.headers.get("content-type")
+    if content_type is not None and content_type.split(";")[0].strip().lower() != "application/json":
+        raise UnsupportedMediaType(f"send the body as application/json, got {shown(content_type)}")

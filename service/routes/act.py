@@ -22,7 +22,7 @@ from pydantic import BaseModel, Field, ValidationError
 from model_format.runtime import OnnxPolicy
 from service.core import Acted, ActingCore, check_batch_size, check_width
 from service.errors import InvalidInput, UnsupportedMediaType, shown
-from service.routes import Core
+from service.routes import Core, require_json_or_none
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
 from service.settings import Settings
 
@@ -152,6 +152,7 @@ async def act(request: Request) -> Response:
     # decoded twice; pydantic's Rust core validates it) and sends its own reply (FastAPI
     # would re-validate a returned model).
     core: ActingCore = request.app.state.core
+    require_json_or_none(request)
     body = parse_act_request(await request.body())
     single = body.observation is not None
     field = "observation" if single else "observations"

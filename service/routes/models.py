@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from service.routes import Core
+from service.routes import Core, require_json_or_none
 from service.schemas import ErrorBody, ModelList
 
 router = APIRouter(tags=["models"])
@@ -30,6 +30,7 @@ def reload_models(request: Request, core: Core) -> ModelList:
     """Rescan the model dir without a restart: new and replaced folders are loaded; a
     folder that fails to load is refused and its previous version, if any, keeps serving."""
     core.authenticate(request.headers.get("x-api-key"), request.headers.get("authorization"))
+    require_json_or_none(request)
     core.registry.load_all()
     return list_models(request, core)
 
