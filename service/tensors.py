@@ -50,7 +50,7 @@ def flat_numbers(data: list, shape: Sequence[int], limit: int) -> list[float]:
     observations; at most ``limit`` values are looked at."""
     if len(data) > limit:
         raise OverLimit(f"data holds more than the {limit} values a request may carry", f"{FIELD}.data")
-    if not any(isinstance(value, list) for value in data):
+    if not data or not isinstance(data[0], list):  # flat: a list inside is refused as not a number
         return [_number(value) for value in data]
     rows, width = (shape[0], shape[1]) if len(shape) == 2 else (None, None)
     if rows is None or len(data) != rows:
