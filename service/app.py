@@ -25,7 +25,7 @@ from model_format.version import VERSION
 from service.batching import Batcher
 from service.core import ActingCore
 from service.drain import Drain
-from service.errors import ServiceError, error_body, http_status
+from service.errors import RETRY_AFTER_S, Overloaded, ServiceError, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
 from service.middleware import AccessGate, BodyLimit, Metrics
 from service.registry import ModelRegistry
@@ -76,7 +76,8 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(ServiceError)
     async def _refused(_request: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(status_code=http_status(exc), content=error_body(exc))
+        headers = {"retry-after": str(RETRY_AFTER_S)} if isinstance(exc, Overloaded) else None
+        return JSONResponse(status_code=http_status(exc), content=error_body(exc), headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:

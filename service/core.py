@@ -21,10 +21,12 @@ from model_format.runtime import Actions, OnnxPolicy
 from service.auth import key_matches
 from service.batching import Batcher, call_work, run_policy, runs_inline
 from service.errors import (
+    RETRY_AFTER_S,
     ClientGone,
     DeadlineExceeded,
     InvalidInput,
     OverLimit,
+    Overloaded,
     Unauthenticated,
     UnknownModel,
     shown,
@@ -58,6 +60,7 @@ class ActingCore:
         self.heavy = asyncio.Semaphore(settings.heavy_concurrency)
         if batcher is not None:
             batcher.heavy = self.heavy
+        self.admitted = 0  # heavy requests waiting or computing (bounded by TRFP_MAX_QUEUED)
 
     def not_ready(self) -> str | None:
         """Why this replica should get no new work (draining, or no model loaded); None when ready."""
@@ -136,6 +139,14 @@ class ActingCore:
             # no deadline task for it (wait_for would cost a task and a loop turn).
             result = await self._compute(policy, obs, steps, candidates, deterministic, seed, work)
         else:
+            # Load shedding: each admitted request holds its observations and noise until it
+            # is answered, so the requests waiting for the heavy slot or a batch are bounded.
+            if self.admitted >= self.settings.max_queued:
+                raise Overloaded(
+                    f"{self.admitted} requests are already waiting or computing (TRFP_MAX_QUEUED); "
+                    f"retry in {RETRY_AFTER_S} s"
+                )
+            self.admitted += 1
             try:
                 result = await asyncio.wait_for(
                     self._run(policy, obs, steps, candidates, deterministic, seed, work, disconnected),
@@ -146,6 +157,8 @@ class ActingCore:
                     f"the request was still computing after {self.settings.request_timeout_s:g} s "
                     "(TRFP_REQUEST_TIMEOUT_S); send less work or retry later"
                 ) from None
+            finally:
+                self.admitted -= 1
         check_outputs(policy, result, field, single=field == "observation")
         BATCH.observe(obs.shape[0])
         NFE.observe(result.nfe)

@@ -48,6 +48,10 @@ class DeadlineExceeded(ServiceError):
     """The request was still computing at its deadline (TRFP_REQUEST_TIMEOUT_S)."""
 
 
+class Overloaded(ServiceError):
+    """More heavy requests are waiting than TRFP_MAX_QUEUED allows: retry later (load shedding)."""
+
+
 class ClientGone(ServiceError):
     """The client disconnected before its work started; nothing is computed for it."""
 
@@ -59,8 +63,11 @@ HTTP_STATUS: dict[type[ServiceError], int] = {
     InvalidInput: 422,
     OverLimit: 422,
     ClientGone: 499,  # nginx's "client closed request": nobody reads it
+    Overloaded: 503,  # with Retry-After: clients and balancers retry it elsewhere or later
     DeadlineExceeded: 504,
 }
+# Seconds an overloaded client is told to wait (Retry-After).
+RETRY_AFTER_S = 1
 
 
 def http_status(exc: ServiceError) -> int:

@@ -9,7 +9,8 @@ or typed ``contents``; outputs go back in ``raw_output_contents``, as Triton sen
 
 Refusals are gRPC status codes with the field at fault named in the details:
 INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, RESOURCE_EXHAUSTED (over a limit, and for
-a message over the size limit, refused by gRPC before it is parsed), DEADLINE_EXCEEDED.
+a message over the size limit, refused by gRPC before it is parsed), UNAVAILABLE (more
+heavy requests waiting than TRFP_MAX_QUEUED), DEADLINE_EXCEEDED.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from service.errors import (
     DeadlineExceeded,
     InvalidInput,
     OverLimit,
+    Overloaded,
     ServiceError,
     Unauthenticated,
     UnknownModel,
@@ -48,6 +50,7 @@ GRPC_STATUS: dict[type[ServiceError], grpc.StatusCode] = {
     UnsupportedMediaType: grpc.StatusCode.INVALID_ARGUMENT,
     InvalidInput: grpc.StatusCode.INVALID_ARGUMENT,
     OverLimit: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    Overloaded: grpc.StatusCode.UNAVAILABLE,  # retryable, as a replica that is down
     ClientGone: grpc.StatusCode.CANCELLED,
     DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
 }

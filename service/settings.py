@@ -60,6 +60,12 @@ class Settings(BaseSettings):
     heavy_concurrency: int = Field(
         1, ge=1, description="calls of more than 64 actor evaluations running at once (others wait their turn)"
     )
+    max_queued: int = Field(
+        256,
+        ge=1,
+        description="most heavy requests (more than 64 actor evaluations, or stochastic) admitted at once, waiting "
+        "or computing; past it a request is answered 503 with Retry-After (gRPC UNAVAILABLE) before it queues",
+    )
     public_paths: list[str] = Field(
         default_factory=list,
         description="with a key set, paths open without it besides the health routes "

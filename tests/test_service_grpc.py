@@ -280,3 +280,15 @@ def test_the_protocol_descriptor_set_is_compiled_from_the_proto(tmp_path):
     rel = PROTO.relative_to(REPO)
     assert protoc.main(["protoc", f"-I{REPO}", f"--descriptor_set_out={out}", str(rel)]) == 0
     assert out.read_bytes() == DESCRIPTOR_SET.read_bytes(), "protocol/ is stale: run make proto"
+
+
+def test_every_domain_error_has_an_http_and_a_grpc_status():
+    # A refusal without a mapping would surface as a 500 / INTERNAL instead of its status.
+    from service.errors import ServiceError, http_status
+    from service.grpc_server import grpc_status
+
+    kinds = ServiceError.__subclasses__()
+    assert len(kinds) >= 8
+    for kind in kinds:
+        error = kind("x")
+        assert 400 <= http_status(error) < 600 and grpc_status(error) != grpc.StatusCode.OK, kind

@@ -239,8 +239,10 @@ def test_a_request_past_its_deadline_gets_504(model_dir, monkeypatch):
 def test_health_checks_answer_while_the_heaviest_allowed_request_runs(model_dir):
     # The heaviest request the default limits allow (max_work actor evaluations, stochastic)
     # runs in a worker thread; health checks must keep answering meanwhile, not after it.
+    # With TRFP_MAX_QUEUED=1 a second heavy request is shed (503, Retry-After) instead of
+    # queueing behind it, and a small deterministic one (inline, never queued) is answered.
     heavy = {"observations": [[0.1, 0.2]] * 1024, "steps": 32, "candidates": 4, "deterministic": False}
-    with serve(model_dir) as url:
+    with serve(model_dir, TRFP_MAX_QUEUED="1") as url:
         done = {}
 
         def run_heavy():
@@ -254,12 +256,18 @@ def test_health_checks_answer_while_the_heaviest_allowed_request_runs(model_dir)
         time.sleep(0.2)
         answered = []
         with httpx.Client(base_url=url, timeout=10) as http:
+            shed = http.post("/act", json={"observation": [0.0, 0.0], "deterministic": False})
+            cheap = http.post("/act", json={"observation": [0.0, 0.0], "steps": 1})
             while thread.is_alive() and len(answered) < 50:
                 r = http.get("/healthz")
                 answered.append((r.status_code, time.perf_counter()))
                 time.sleep(0.02)
         thread.join()
+        after = httpx.post(f"{url}/act", json={"observation": [0.0, 0.0], "deterministic": False}, timeout=30)
     assert done["status"] == 200
+    assert shed.status_code == 503 and shed.headers["retry-after"] == "1", shed.text
+    assert "TRFP_MAX_QUEUED" in shed.json()["error"]
+    assert cheap.status_code == 200 and after.status_code == 200  # the count went back down
     during = [t for status, t in answered if status == 200 and t < done["at"]]
     assert len(during) >= 3, (len(during), done)  # answered while the heavy request was still running
 
