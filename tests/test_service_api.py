@@ -137,7 +137,7 @@ def test_model_routes_health_and_docs(client):
     assert card["obs_dim"] == 2 and card["sampler"]["steps"] == 4
     assert client.get("/models/nope").status_code == 404
     assert client.get("/healthz").json() == {"status": "ok"}
-    assert client.get("/readyz").json()["models"] == [MODEL]
+    assert client.get("/readyz").json() == {"status": "ready", "loaded": 1, "models": [MODEL]}
     assert "/act" in client.get("/openapi.json").json()["paths"]
     assert client.get("/docs").status_code == 200
 
@@ -177,6 +177,10 @@ def test_api_key(model_dir, monkeypatch):
         bearer = {"authorization": "Bearer s3cret"}
         assert c.post("/act", json={"observation": [0, 0]}, headers=bearer).status_code == 200
         assert c.get("/healthz").status_code == 200
+        # Readiness is open to probes, but names the models only to a client with the key.
+        assert c.get("/readyz").json() == {"status": "ready", "loaded": 1}
+        assert c.get("/readyz", headers={"x-api-key": "nope"}).json() == {"status": "ready", "loaded": 1}
+        assert c.get("/readyz", headers=bearer).json()["models"] == [MODEL]
         raw = np.zeros(2, np.float32).tobytes()
         assert c.post("/act/raw", content=raw, headers={"content-type": "application/octet-stream"}).status_code == 401
         keyed = {"content-type": "application/octet-stream", "x-api-key": "s3cret"}

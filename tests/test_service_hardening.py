@@ -198,10 +198,18 @@ def test_bad_oip_tensors_get_a_4xx(client, tensor, status, words):
 def test_act_and_reload_take_json_or_no_content_type_only(client):
     # text/plain and forms are what a web page may POST cross-site without a preflight.
     body = json.dumps({"observation": [0.0, 0.0]})
+    infer = json.dumps({"inputs": [{"name": "observation", "shape": [1, 2], "datatype": "FP32", "data": [0.0, 0.0]}]})
+    infer_path = f"/v2/models/{MODEL}/infer"
     for content_type in ("text/plain", "application/x-www-form-urlencoded", "multipart/form-data; boundary=x"):
         r = client.post("/act", content=body, headers={"content-type": content_type})
         assert r.status_code == 415 and "application/json" in r.json()["error"], r.text
         assert client.post("/models/reload", content=b"a=b", headers={"content-type": content_type}).status_code == 415
+        r = client.post(infer_path, content=infer, headers={"content-type": content_type})
+        assert r.status_code == 415 and "application/octet-stream" in r.json()["error"], r.text
+    # The OIP route also takes Triton's binary extension as application/octet-stream (aiohttp).
+    for content_type in ("application/json", "application/octet-stream", None):
+        headers = {"content-type": content_type} if content_type else {}
+        assert client.post(infer_path, content=infer, headers=headers).status_code == 200, content_type
     for headers in ({"content-type": "application/json; charset=utf-8"}, {"content-type": "Application/JSON"}, {}):
         assert client.post("/act", content=body, headers=headers).status_code == 200, headers
     assert client.post("/models/reload").status_code == 200

@@ -19,10 +19,23 @@ async def acting_core(request: Request) -> ActingCore:
 Core = Annotated[ActingCore, Depends(acting_core)]
 
 
-def require_json_or_none(request: Request) -> None:
-    """415 unless the request has no content type or ``application/json``: a web page can
-    send a cross-site POST without asking first only as text/plain, a form or multipart,
-    so refusing those keeps any page the operator opens from acting or reloading."""
+def media_type(request: Request) -> str | None:
+    """The request's content type without parameters, lower case (None without one)."""
     content_type = request.headers.get("content-type")
-    if content_type is not None and content_type.split(";")[0].strip().lower() != "application/json":
-        raise UnsupportedMediaType(f"send the body as application/json, got {shown(content_type)}")
+    return None if content_type is None else content_type.split(";")[0].strip().lower()
+
+
+def require_media_type(request: Request, *allowed: str) -> None:
+    """415 unless the request has no content type or one of ``allowed``. A web page can
+    send a cross-site POST without asking first only as text/plain, a form or multipart:
+    refusing every other type keeps any page the operator opens from acting or reloading."""
+    kind = media_type(request)
+    if kind is not None and kind not in allowed:
+        raise UnsupportedMediaType(
+            f"send the body as {' or '.join(allowed)}, got {shown(request.headers['content-type'])}"
+        )
+
+
+def require_json_or_none(request: Request) -> None:
+    """``require_media_type`` for the JSON routes (``/act``, ``/models/reload``)."""
+    require_media_type(request, "application/json")

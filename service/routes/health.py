@@ -6,6 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from service.auth import key_matches
 from service.metrics import REGISTRY
 from service.schemas import ErrorBody
 
@@ -20,12 +21,23 @@ def healthz() -> dict:
 
 @router.get("/readyz", responses={503: {"model": ErrorBody}})
 def readyz(request: Request):
-    """Readiness: at least one model is loaded, and no SIGTERM received (503 while draining)."""
+    """Readiness: at least one model is loaded, and no SIGTERM received (503 while draining).
+
+    The route is open without the key (probes carry none): with a key set, the names of
+    the loaded models are listed only to a request that carries it; others get the count."""
     core = request.app.state.core
     reason = core.not_ready()
     if reason is not None:
         return JSONResponse(status_code=503, content={"error": reason, "detail": []})
-    return {"status": "ready", "models": sorted(core.registry.models)}
+    models = core.registry.models
+    answer = {"status": "ready", "loaded": len(models)}
+    expected = core.settings.api_key
+    headers = request.headers
+    if expected is None or key_matches(
+        expected.get_secret_value(), headers.get("x-api-key"), headers.get("authorization")
+    ):
+        answer["models"] = sorted(models)
+    return answer
 
 
 @router.get("/metrics", response_class=Response)

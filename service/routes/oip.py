@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Valida
 
 from model_format.version import VERSION
 from service.errors import InvalidInput, shown
-from service.routes import Core
+from service.routes import Core, require_media_type
 from service.schemas import ErrorBody, inline_refs
 from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
 
@@ -205,6 +205,9 @@ def infer_reply(request: InferRequest, done) -> tuple[bytes, bytes]:
 )
 async def infer(request: Request, core: Core, name: str) -> Response:
     """Actions for the observations in the one input tensor (JSON, or Triton's binary extension)."""
+    # JSON (KServe clients), or Triton's binary extension: tritonclient sends it with no
+    # content type over geventhttpclient and as application/octet-stream over aiohttp.
+    require_media_type(request, "application/json", "application/octet-stream")
     body, binary = parse_infer_request(await request.body(), request.headers.get("inference-header-content-length"))
     params, tensor = body.parameters, body.inputs[0]
     done = await core.act(
