@@ -272,3 +272,16 @@ def test_a_failed_write_leaves_the_old_file_whole(tmp_path, monkeypatch):
         atomic_write_text(path, '{"status": "finished"}')
     assert json.loads(path.read_text()) == {"status": "running"}
     assert [p.name for p in tmp_path.iterdir()] == ["trial.json"]  # no temporary left behind
+
+
+def test_every_shipped_sweep_pins_the_entropy_accounting():
+    # The sweeps reproduce logged results: a TRFP variant that took the trainer's default
+    # accounting would silently train another arm (and refuse to resume its trials) the
+    # day that default changes.
+    import tomllib
+
+    for path in sorted((REPO / "sweeps").glob("*.toml")):
+        data = tomllib.loads(path.read_text())
+        for name, fields in data["variants"].items():
+            if fields.get("method", "trfp") == "trfp":
+                assert "surrogate_u0" in data.get("config", {}) | fields, f"{path.name} [variants.{name}]"
