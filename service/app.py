@@ -171,7 +171,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     core = lambda: getattr(app.state, "core", None)  # noqa: E731 - set by the lifespan
     app.add_middleware(BodyLimit, limit=cached_body_limit(settings, core))
     key = settings.api_key.get_secret_value() if settings.api_key else None
-    app.add_middleware(AccessGate, api_key=key, public_paths=settings.public_paths)  # before any body is read
+    app.add_middleware(  # before any body is read
+        AccessGate, api_key=key, public_paths=settings.public_paths, allowed_origins=settings.allowed_origins
+    )
     draining = lambda: core() is not None and core().draining
     app.add_middleware(Metrics, instance=settings.instance, closing=draining)  # outermost: counts 401s and 413s too
     install_error_handlers(app)

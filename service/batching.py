@@ -17,8 +17,8 @@ it would get alone (same seed, same actions).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections import defaultdict, deque
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,30 +54,26 @@ async def run_policy(
     inline_max_work: int = INLINE_MAX_WORK,
     heavy: asyncio.Semaphore | None = None,
     work: int | None = None,
-    wanted: Callable[[], bool] | None = None,
+    slot_held: bool = False,
 ) -> Actions:
     """``policy.act_with_noise``: inline when small (returns without suspending), else in a
     worker thread (ONNX Runtime releases the GIL: the event loop keeps accepting requests).
     ``work`` is the call's ``call_work``, when the caller has it already.
 
-    ``heavy`` bounds the worker-thread calls running at once. A call holds its slot until
-    its thread is done, even when the request waiting for it was dropped at its deadline
-    (a running ONNX Runtime call cannot be stopped), so dropped work never piles up.
-    ``wanted`` is asked once the slot is taken: a call nobody waits for any more (its
-    requests dropped at their deadline while it queued for the slot) raises ``Abandoned``
-    instead of running.
+    ``heavy`` bounds the worker-thread calls running at once (``slot_held``: the caller
+    has taken the slot already). A call holds its slot until its thread is done, even when
+    the request waiting for it was dropped at its deadline (a running ONNX Runtime call
+    cannot be stopped), so dropped work never piles up.
     """
     if work is None:
         work = call_work(policy, obs.shape[0], steps, u0.shape[1], deterministic)
-    if runs_inline(work, deterministic, inline_max_work):
+    if not slot_held and runs_inline(work, deterministic, inline_max_work):
         return policy.act_with_noise(obs, u0, eps, steps, deterministic)
     loop = asyncio.get_running_loop()
     if heavy is None:
         return await loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
-    await heavy.acquire()
-    if wanted is not None and not wanted():
-        heavy.release()
-        raise Abandoned
+    if not slot_held:
+        await heavy.acquire()
     try:
         future = loop.run_in_executor(None, policy.act_with_noise, obs, u0, eps, steps, deterministic)
     except BaseException:
@@ -87,11 +83,7 @@ async def run_policy(
     return await asyncio.shield(future)
 
 
-class Abandoned(Exception):
-    """A queued call whose requests were all dropped at their deadline before it ran."""
-
-
-@dataclass
+@dataclass(eq=False)  # compared by identity: a dropped request leaves its queue by ``remove``
 class _Pending:
     obs: np.ndarray
     u0: np.ndarray
@@ -109,7 +101,6 @@ class Batcher:
         self._queues: dict[tuple, deque[_Pending]] = defaultdict(deque)
         self._running: set[tuple] = set()
         self.calls = 0  # ONNX Runtime calls made (for tests and the benchmark)
-        self.abandoned = 0  # calls not made: every request of them dropped at its deadline
 
     async def act(
         self,
@@ -143,27 +134,43 @@ class Batcher:
                 else:
                     self._running.discard(key)
                     self._queues.pop(key, None)
-        future = asyncio.get_running_loop().create_future()
-        self._queues[key].append(_Pending(obs, u0, eps, future))
+        pending = _Pending(obs, u0, eps, asyncio.get_running_loop().create_future())
+        self._queues[key].append(pending)
         if key not in self._running:
             self._running.add(key)
             asyncio.create_task(self._drain(key, policy, steps, deterministic))
-        return await future
+        try:
+            return await pending.future
+        except asyncio.CancelledError:
+            # Dropped at its deadline while queued: it leaves the queue now, with its arrays,
+            # so requests that time out cannot pile up behind a busy slot (TRFP_MAX_QUEUED
+            # counts only the requests still waiting).
+            queue = self._queues.get(key)
+            if queue is not None:
+                with contextlib.suppress(ValueError):
+                    queue.remove(pending)
+            raise
 
     async def _drain(self, key: tuple, policy: OnnxPolicy, steps: int, deterministic: bool) -> None:
         queue = self._queues[key]
+        per_row = call_work(policy, 1, steps, key[2], deterministic)
         try:
             if self.max_wait_s > 0:
                 await asyncio.sleep(self.max_wait_s)
             while queue:
-                group, rows = [], 0
-                while queue and (not group or rows + len(queue[0].obs) <= self.max_rows):
-                    pending = queue.popleft()
-                    if pending.future.done():  # dropped at its deadline while it queued: no work for it
-                        continue
-                    group.append(pending)
-                    rows += len(pending.obs)
+                held = False
+                if self.heavy is not None and not runs_inline(
+                    self._group_rows(queue) * per_row, deterministic, self.inline_max_work
+                ):
+                    # The slot first, then the group: the requests stay in the queue while the
+                    # call waits, so one dropped at its deadline meanwhile leaves it (and frees
+                    # its arrays) instead of waiting in a group nobody wants.
+                    await self.heavy.acquire()
+                    held = True
+                group = self._take_group(queue)
                 if not group:
+                    if held:
+                        self.heavy.release()
                     continue
                 obs = np.concatenate([p.obs for p in group])
                 u0 = np.concatenate([p.u0 for p in group])
@@ -172,12 +179,8 @@ class Batcher:
                 try:
                     result = await run_policy(
                         policy, obs, u0, eps, steps, deterministic, self.inline_max_work, self.heavy,
-                        wanted=lambda group=group: not all(p.future.done() for p in group),
+                        work=len(obs) * per_row, slot_held=held,
                     )  # fmt: skip
-                except Abandoned:
-                    self.calls -= 1  # counted above, never made
-                    self.abandoned += 1
-                    continue
                 except Exception as exc:  # hand the failure to every waiting request
                     for p in group:
                         if not p.future.done():
@@ -193,3 +196,26 @@ class Batcher:
             self._running.discard(key)
             if not queue:
                 self._queues.pop(key, None)
+
+    def _group_rows(self, queue: deque[_Pending]) -> int:
+        """The rows ``_take_group`` would take now (requests still waiting, up to ``max_rows``)."""
+        rows = 0
+        for pending in queue:
+            if pending.future.done():
+                continue
+            if rows and rows + len(pending.obs) > self.max_rows:
+                break
+            rows += len(pending.obs)
+        return rows
+
+    def _take_group(self, queue: deque[_Pending]) -> list[_Pending]:
+        """The next call's requests, oldest first, up to ``max_rows`` observations; a request
+        whose waiter is gone (its future done) is skipped."""
+        group, rows = [], 0
+        while queue and (not group or rows + len(queue[0].obs) <= self.max_rows):
+            pending = queue.popleft()
+            if pending.future.done():
+                continue
+            group.append(pending)
+            rows += len(pending.obs)
+        return group

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from starlette.exceptions import HTTPException
 
 from service.auth import is_public, key_matches
+from service.errors import shown
 from service.metrics import observe_request
 
 ACCESS_LOG = logging.getLogger("trfp.access")
@@ -63,25 +64,67 @@ class BodyLimit:
         await self.app(scope, counted, send)
 
 
-class AccessGate:
-    """With an API key set, every route but the health routes (and ``public_paths``) needs
-    the key, checked before a byte of the body is read: a request without it costs nothing."""
+# Methods a web page of another origin may send with no say of ours: only these pass the
+# origin check (they change nothing here).
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
-    def __init__(self, app, api_key: str | None, public_paths: list[str]):
+
+def same_origin(origin: str, host: str | None) -> bool:
+    """Whether a browser's ``Origin`` (``scheme://host[:port]``) names the host the request
+    was sent to (the ``Host`` header): a page served here, such as ``/docs``."""
+    netloc = origin.partition("://")[2]
+    return host is not None and netloc != "" and netloc.lower() == host.lower()
+
+
+class AccessGate:
+    """Checked from the headers, before a byte of the body is read (a refused request costs
+    nothing):
+
+    - with an API key set, every route but the health routes (and ``public_paths``) needs it;
+    - a request other than GET, HEAD or OPTIONS that a web page of another origin sent (its
+      ``Origin`` header, which browsers add to every such request) is refused unless the
+      origin is in ``allowed_origins``: a page can POST here without a CORS preflight (as
+      text/plain, a form, or a body with no content type), so without this any page the
+      operator opens could act or reload a key-less local service. Clients outside a
+      browser (curl, httpx, tritonclient, Node) send no ``Origin`` and pass.
+    """
+
+    def __init__(self, app, api_key: str | None, public_paths: list[str], allowed_origins: list[str] = ()):
         self.app, self.api_key, self.public_paths = app, api_key, public_paths
+        self.allowed_origins = frozenset(o.rstrip("/").lower() for o in allowed_origins)
 
     async def __call__(self, scope, receive, send):
-        """401 unless the path is public or the headers carry the key."""
-        if scope["type"] != "http" or self.api_key is None or is_public(scope["path"], self.public_paths):
+        """401 without the key where one is needed, 403 for another origin's page."""
+        if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        api_key = authorization = None
+        checks_key = self.api_key is not None and not is_public(scope["path"], self.public_paths)
+        checks_origin = scope["method"] not in SAFE_METHODS
+        if not (checks_key or checks_origin):
+            return await self.app(scope, receive, send)
+        api_key = authorization = origin = host = None
         for name, value in scope.get("headers", []):
             if name == b"x-api-key":
                 api_key = value.decode("latin-1")
             elif name == b"authorization":
                 authorization = value.decode("latin-1")
-        if not key_matches(self.api_key, api_key, authorization):
+            elif name == b"origin":
+                origin = value.decode("latin-1")
+            elif name == b"host":
+                host = value.decode("latin-1")
+        if checks_key and not key_matches(self.api_key, api_key, authorization):
             return await _reject(send, 401, "missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+        if (
+            checks_origin
+            and origin is not None
+            and not same_origin(origin, host)
+            and origin.rstrip("/").lower() not in self.allowed_origins
+        ):
+            return await _reject(
+                send,
+                403,
+                f"a request from a web page of another origin ({shown(origin)}) is refused; "
+                "allow that origin with TRFP_ALLOWED_ORIGINS",
+            )
         await self.app(scope, receive, send)
 
 

@@ -71,6 +71,11 @@ class Settings(BaseSettings):
         description="with a key set, paths open without it besides the health routes "
         "(e.g. /metrics, /docs, /openapi.json; a trailing * matches a prefix)",
     )
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description="web origins (scheme://host[:port]) whose pages may POST here, as JSON; a POST from any other "
+        "page's origin gets 403 (a page served here, such as /docs, and clients outside a browser always pass)",
+    )
     batching: bool = Field(True, description="merge concurrent /act calls of one model and setting into one call")
     batch_max_rows: int = Field(
         64, ge=1, description="most observations in one merged call (a larger request runs alone)"

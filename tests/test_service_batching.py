@@ -85,11 +85,12 @@ def test_requests_dropped_at_their_deadline_cost_no_call():
         first = asyncio.create_task(batcher.act(policy, obs, 1, 4, True, 0))  # waits for the slot
         queued = [asyncio.create_task(batcher.act(policy, obs, 1, 4, True, i)) for i in (1, 2)]
         await asyncio.sleep(0.01)
-        first.cancel()  # its deadline: the queued two are drained as one call, which waits for the slot
+        first.cancel()  # its deadline: the queued two are drained, the drain waits for the slot
         await asyncio.sleep(0.01)
         for task in queued:
             task.cancel()  # their deadline too, before the slot frees
         await asyncio.sleep(0.01)
+        assert sum(map(len, batcher._queues.values())) == 0  # they left the queue with their arrays
         batcher.heavy.release()
         await asyncio.sleep(0.05)
         late = [asyncio.create_task(batcher.act(policy, obs, 1, 4, True, 9))]
@@ -106,7 +107,6 @@ def test_requests_dropped_at_their_deadline_cost_no_call():
         return batcher, await asyncio.gather(*late), result
 
     batcher, late, result = asyncio.run(scenario())
-    assert batcher.abandoned == 1  # the queued pair: nobody waited for it once it got the slot
     assert made == [1, 1]  # the late request and the blocked one: no call for a dropped request
     np.testing.assert_allclose(result.actions, policy.act(obs, 1, 4, True, 3).actions, atol=1e-6)
     assert late[0].actions.shape == (1, 2)
@@ -160,3 +160,61 @@ def test_concurrent_clients_each_get_their_own_actions(live_server):
         for body, reply in zip(bodies, replies):
             assert reply.status_code == 200
             assert reply.json()["action"] == http.post("/act", json=body).json()["action"]
+
+
+def test_requests_dropped_while_the_slot_is_busy_free_their_arrays_at_once():
+    # A stream of requests timing out behind a busy heavy slot must not pile up in memory:
+    # each one's observations leave the batcher when it is dropped, not when the slot frees.
+    import asyncio
+    import gc
+    import weakref
+
+    from model_format.runtime import OnnxPolicy
+    from service.batching import Batcher
+
+    policy = OnnxPolicy(SERVED_MODEL)
+
+    async def scenario():
+        batcher = Batcher(max_rows=16, inline_max_work=0)
+        batcher.heavy = asyncio.Semaphore(1)
+        await batcher.heavy.acquire()  # another request's heavy call holds the only slot
+        first = asyncio.create_task(batcher.act(policy, np.zeros((1, 2), np.float32), 1, 4, True, 0))
+        await asyncio.sleep(0.01)  # waits for the slot: the next requests of its key queue behind it
+        alive = []
+        for i in range(20):
+            obs = np.full((1, 2), 0.01 * i, np.float32)
+            alive.append(weakref.ref(obs))
+            task = asyncio.create_task(batcher.act(policy, obs, 1, 4, True, i))
+            del obs
+            await asyncio.sleep(0.005)
+            task.cancel()  # its deadline
+            await asyncio.sleep(0)
+        del task  # a cancelled task keeps its frame (and the arrays) through its exception
+        await asyncio.sleep(0.01)
+        gc.collect()
+        held = sum(ref() is not None for ref in alive)
+        batcher.heavy.release()
+        answered = await first
+        # And behind a drain that waits for the slot (its first request dropped too).
+        await batcher.heavy.acquire()
+        lone = asyncio.create_task(batcher.act(policy, np.zeros((1, 2), np.float32), 1, 4, True, 0))
+        await asyncio.sleep(0.01)
+        obs = np.ones((1, 2), np.float32)
+        alive = [weakref.ref(obs)]
+        queued = asyncio.create_task(batcher.act(policy, obs, 1, 4, True, 1))
+        del obs
+        await asyncio.sleep(0.01)
+        lone.cancel()  # the drain starts and waits for the slot
+        await asyncio.sleep(0.01)
+        queued.cancel()
+        await asyncio.sleep(0.01)
+        del queued, lone
+        gc.collect()
+        held += sum(ref() is not None for ref in alive)
+        batcher.heavy.release()
+        await asyncio.sleep(0.01)
+        return held, answered
+
+    held, first = asyncio.run(scenario())
+    assert held == 0
+    assert first.actions.shape == (1, 2)  # the request still waiting is answered

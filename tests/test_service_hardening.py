@@ -215,6 +215,22 @@ def test_act_and_reload_take_json_or_no_content_type_only(client):
     assert client.post("/models/reload").status_code == 200
 
 
+def test_a_post_from_another_origins_page_is_refused_before_its_body_is_read(model_dir, monkeypatch):
+    # A page may POST cross-site without a preflight also with no content type at all (an
+    # ArrayBuffer body): the content-type rules cannot stop that, the Origin header does.
+    body = json.dumps({"observation": [0.0, 0.0]})
+    evil = {"origin": "https://evil.example"}
+    with TestClient(_app(monkeypatch, model_dir, TRFP_ALLOWED_ORIGINS='["https://app.example"]')) as c:
+        for path in ("/act", "/models/reload", f"/v2/models/{MODEL}/infer", "/act/raw"):
+            r = c.post(path, content=body, headers=evil)
+            assert r.status_code == 403 and "TRFP_ALLOWED_ORIGINS" in r.json()["error"], (path, r.text)
+        assert c.post("/act", content=body, headers={"origin": "null"}).status_code == 403  # a sandboxed frame
+        assert c.get("/models", headers=evil).status_code == 200  # reads change nothing
+        for origin in ("http://testserver", "https://app.example", "https://APP.example/"):  # own page; allowed
+            assert c.post("/act", content=body, headers={"origin": origin}).status_code == 200, origin
+        assert c.post("/act", content=body).status_code == 200  # no browser, no Origin
+
+
 def test_oip_data_flat_or_nested_as_its_shape_gives_the_same_actions(client):
     rows = [[0.1, -0.2], [0.3, 0.4]]
     answers = [
