@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from model_format import read_card, transport_plan
-from tests.conftest import REPO, run_module
+from tests.conftest import REPO, SERVED_MODEL, run_module
 from training.run.checkpoint import load_checkpoint
 
 MODEL = "MultiGoal-v0"
@@ -336,3 +336,21 @@ def test_episode_gif_writes_the_first_seconds_scaled_and_refuses_bad_input(tmp_p
         assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "x.gif").exists() and gif.stat().st_size > 0
+
+
+def test_multigoal_modes_counts_each_draw_for_the_goal_it_points_at():
+    from model_format.runtime import OnnxPolicy
+    from tools.multigoal_modes import mode_counts
+
+    counts = mode_counts(SERVED_MODEL, 500, 4, 7)
+    actions = OnnxPolicy(SERVED_MODEL).act(np.zeros((500, 2), np.float32), 4, 1, True, 7).actions
+    x, y = actions[:, 0], actions[:, 1]
+    # The nearest goal direction is the quadrant split by the diagonals.
+    by_quadrant = [np.sum((abs(x) > abs(y)) & (x > 0)), np.sum((abs(x) > abs(y)) & (x < 0)),
+                   np.sum((abs(y) >= abs(x)) & (y > 0)), np.sum((abs(y) >= abs(x)) & (y < 0))]  # fmt: skip
+    assert counts.tolist() == by_quadrant and counts.sum() == 500
+    assert (counts > 0).sum() >= 2  # the shipped policy is multimodal at its start
+    table = run_module("tools.multigoal_modes", str(SERVED_MODEL), "--draws", "100", check=True).stdout
+    assert "| goal 0 (+5, +0) |" in table and str(SERVED_MODEL) in table
+    refused = run_module("tools.multigoal_modes", str(REPO / "models" / "Hopper-v5"))
+    assert refused.returncode == 2 and "not of MultiGoal-v0" in refused.stderr and "Traceback" not in refused.stderr
