@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
 from torch import distributions as D
@@ -266,8 +267,11 @@ def test_straightening_target_is_the_noise_free_rollout():
     assert captured["t"].min() >= 0 and captured["t"].max() <= 0.75
 
 
-def test_surrogate_log_prob_is_prior_plus_tail_minus_squash():
-    agent = _agent()
+@pytest.mark.parametrize("surrogate_u0", [True, False])
+def test_surrogate_log_prob_is_prior_plus_tail_minus_squash(surrogate_u0):
+    # Eq. surrogate_logp with the prior term (--surrogate-u0, the paper's), and the default
+    # without it: the tail transition alone, minus the squashing's log-determinant.
+    agent = _agent(surrogate_u0=surrogate_u0)
     obs, u0 = torch.randn(4, 3), torch.randn(4, 2)
     with torch.no_grad():
         u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)
@@ -275,14 +279,19 @@ def test_surrogate_log_prob_is_prior_plus_tail_minus_squash():
         action, log_prob, u_end, velocity = agent._sample(obs, u_cut, u0)
         _, log_sigma = agent.actor(obs, u_cut, torch.full((4, 1), 0.75))
         eps = (u_end - u_cut - 0.25 * velocity) / log_sigma.exp()
-    expected = (
-        D.Normal(0.0, 1.0).log_prob(u0).sum(-1)
-        + D.Normal(u_cut + 0.25 * velocity, log_sigma.exp()).log_prob(u_end).sum(-1)
-        - squash_log_det(u_end, agent.action_scale)
+    expected = D.Normal(u_cut + 0.25 * velocity, log_sigma.exp()).log_prob(u_end).sum(-1) - squash_log_det(
+        u_end, agent.action_scale
     )
+    if surrogate_u0:
+        expected = expected + D.Normal(0.0, 1.0).log_prob(u0).sum(-1)
     torch.testing.assert_close(log_prob, expected, atol=1e-4, rtol=1e-4)
     assert eps.abs().max() < 10
     assert (action.abs() <= 2.0).all()
+
+
+def test_the_default_accounting_is_the_tail_term():
+    # Decided by docs/results/entropy-decision.md; the sweeps pin their own accounting.
+    assert TrainConfig().surrogate_u0 is False
 
 
 def test_q_guided_selection_keeps_the_candidate_with_the_best_min_q():

@@ -58,7 +58,7 @@ def test_changed_file_fails_the_sha256_check(model_dir):
         (lambda c: c["sampler"].update(tail=9), "tail L=9 exceeds steps K=4"),
         (lambda c: c.update(unexpected=1), "unexpected"),
         (lambda c: c.pop("obs_dim"), "obs_dim"),
-        (lambda c: c["eval"]["standard"].update(goals={"0": 30}), "counts of at most 20 episodes"),
+        (lambda c: c["eval"]["standard"].update(goals={"0": 51}), "counts of at most 50 episodes"),
         (lambda c: c["eval"]["standard"].update(goals={"5": 1}), "goals"),
     ],
 )

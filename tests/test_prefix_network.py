@@ -115,7 +115,7 @@ def test_state_dict_round_trip_keeps_v_ode():
 @pytest.mark.parametrize("prefix_network", ["shared", "separate"])
 def test_surrogate_without_u0_drops_exactly_log_n_u0(prefix_network):
     config = dict(hidden_sizes=(16, 16), prefix_network=prefix_network)
-    a = TRFPAgent(TrainConfig(**config), 3, np.full(2, -2.0), np.full(2, 2.0), torch.device("cpu"))
+    a = TRFPAgent(TrainConfig(**config, surrogate_u0=True), 3, np.full(2, -2.0), np.full(2, 2.0), torch.device("cpu"))
     b = TRFPAgent(TrainConfig(**config, surrogate_u0=False), 3, np.full(2, -2.0), np.full(2, 2.0), torch.device("cpu"))
     b.load_state_dict(a.state_dict())
     obs, u0 = torch.randn(8, 3), torch.randn(8, 2)

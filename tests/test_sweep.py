@@ -285,3 +285,13 @@ def test_every_shipped_sweep_pins_the_entropy_accounting():
         for name, fields in data["variants"].items():
             if fields.get("method", "trfp") == "trfp":
                 assert "surrogate_u0" in data.get("config", {}) | fields, f"{path.name} [variants.{name}]"
+
+
+def test_a_trials_command_names_its_accounting_and_prefix_whatever_the_defaults():
+    from training.run.config import TrainConfig
+    from training.sweep import Trial
+
+    for surrogate, flag in ((True, "--surrogate-u0"), (False, "--no-surrogate-u0")):
+        config = TrainConfig(env="Hopper-v5", surrogate_u0=surrogate).to_dict()
+        command = Trial("Hopper-v5", "v", 0, "trfp", config, "/tmp/x").command()
+        assert flag in command and "--prefix-network" in command, command

@@ -86,7 +86,10 @@ class Trial:
             value = self.config[f.name]
             if f.name == "threads":
                 value = 1
-            explicit = f.name in ("env", "seed", "steps", "threads")  # always on the line, whatever the defaults
+            # Always on the line, whatever the defaults: what names the trial, and the choices
+            # whose default has changed or may change (a trainer of another version than
+            # this sweep must not train another arm).
+            explicit = f.name in ("env", "seed", "steps", "threads", "surrogate_u0", "prefix_network")
             if not explicit and (value == defaults[f.name] or value is None):
                 continue
             flag = "--" + f.name.replace("_", "-")

@@ -56,9 +56,10 @@ class TrainConfig:
     straightening: bool = _opt(True, "flow straightening regularization (ablation: --no-straightening)")
     target_entropy: float | None = _opt(None, "alpha's entropy target (default -dim(A))")
     surrogate_u0: bool = _opt(
-        True,
-        "count log N(u0) in the surrogate log-likelihood (Eq. surrogate_logp); ablation --no-surrogate-u0 "
-        "drops it from the critic target, actor and alpha losses",
+        False,
+        "count log N(u0) in the surrogate log-likelihood, as the paper does (Eq. surrogate_logp); off by "
+        "default: the critic target, actor and alpha losses use the tail term alone, a lower bound of the "
+        "entropy (docs/results/entropy-decision.md)",
     )
     init_alpha: float = _opt(1.0, "initial temperature alpha (SAC's 1.0; not in the table)")
     learning_starts: int = _opt(5000, "uniform random actions before learning starts")
