@@ -160,14 +160,15 @@ class Batcher:
             while queue:
                 held = False
                 if self.heavy is not None and not runs_inline(
-                    self._group_rows(queue) * per_row, deterministic, self.inline_max_work
+                    self._next_group(queue)[1] * per_row, deterministic, self.inline_max_work
                 ):
                     # The slot first, then the group: the requests stay in the queue while the
                     # call waits, so one dropped at its deadline meanwhile leaves it (and frees
                     # its arrays) instead of waiting in a group nobody wants.
                     await self.heavy.acquire()
                     held = True
-                group = self._take_group(queue)
+                taken = [queue.popleft() for _ in range(self._next_group(queue)[0])]
+                group = [p for p in taken if not p.future.done()]
                 if not group:
                     if held:
                         self.heavy.release()
@@ -197,25 +198,15 @@ class Batcher:
             if not queue:
                 self._queues.pop(key, None)
 
-    def _group_rows(self, queue: deque[_Pending]) -> int:
-        """The rows ``_take_group`` would take now (requests still waiting, up to ``max_rows``)."""
-        rows = 0
+    def _next_group(self, queue: deque[_Pending]) -> tuple[int, int]:
+        """The next call's extent: how many queue entries it takes from the left and the rows
+        of those still waiting (oldest first, up to ``max_rows``; an entry whose waiter is
+        gone, its future done, is taken and skipped)."""
+        taken = rows = 0
         for pending in queue:
-            if pending.future.done():
-                continue
-            if rows and rows + len(pending.obs) > self.max_rows:
-                break
-            rows += len(pending.obs)
-        return rows
-
-    def _take_group(self, queue: deque[_Pending]) -> list[_Pending]:
-        """The next call's requests, oldest first, up to ``max_rows`` observations; a request
-        whose waiter is gone (its future done) is skipped."""
-        group, rows = [], 0
-        while queue and (not group or rows + len(queue[0].obs) <= self.max_rows):
-            pending = queue.popleft()
-            if pending.future.done():
-                continue
-            group.append(pending)
-            rows += len(pending.obs)
-        return group
+            if not pending.future.done():
+                if rows and rows + len(pending.obs) > self.max_rows:
+                    break
+                rows += len(pending.obs)
+            taken += 1
+        return taken, rows

@@ -76,9 +76,13 @@ class ActingCore:
         Over HTTP the ASGI gate has checked it already, before the body was read; the core
         checks again so that every transport (gRPC too) gets the same rule.
         """
-        expected = self.settings.api_key
-        if expected is not None and not key_matches(expected.get_secret_value(), api_key, authorization):
+        if not self.key_given(api_key, authorization):
             raise Unauthenticated("missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+
+    def key_given(self, api_key: str | None, authorization: str | None = None) -> bool:
+        """Whether the request carries the configured key, or none is configured."""
+        expected = self.settings.api_key
+        return expected is None or key_matches(expected.get_secret_value(), api_key, authorization)
 
     def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
         """The named (or default) model; refused naming the loaded ones otherwise."""

@@ -6,7 +6,6 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.auth import key_matches
 from service.metrics import REGISTRY
 from service.schemas import ErrorBody
 
@@ -31,11 +30,7 @@ def readyz(request: Request):
         return JSONResponse(status_code=503, content={"error": reason, "detail": []})
     models = core.registry.models
     answer = {"status": "ready", "loaded": len(models)}
-    expected = core.settings.api_key
-    headers = request.headers
-    if expected is None or key_matches(
-        expected.get_secret_value(), headers.get("x-api-key"), headers.get("authorization")
-    ):
+    if core.key_given(request.headers.get("x-api-key"), request.headers.get("authorization")):
         answer["models"] = sorted(models)
     return answer
 
