@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import shutil
 import socket
@@ -46,6 +47,22 @@ def run_module(module: str, *args: str, timeout: float = 300, check: bool = Fals
     if check and proc.returncode != 0:
         raise AssertionError(f"{module} {args} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
+
+
+def call_main(main, *args: str) -> tuple[int, str]:
+    """Call a command's ``main(argv)`` in this process: (exit code, stderr).
+
+    For refusals, which happen before any work: the same code path as the command line
+    without a fresh interpreter's imports. An exception escapes and fails the test, as a
+    traceback on the command line would.
+    """
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's own refusals
+            code = exc.code
+    return code, err.getvalue()
 
 
 @pytest.fixture(scope="session")

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tests.conftest import PYTHON, REPO, run_module
-from training.baselines import SACRun
+from tests.conftest import PYTHON, REPO, call_main, run_module
+from training.baselines import SACRun, main
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_manifest
 from training.run.config import TrainConfig
 from training.run.metrics import read_metrics
@@ -51,8 +51,8 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path, monkeypatch
     out = tmp_path / "both.png"
     run_module("training.plot", str(tiny_run), str(sac), "--out", str(out), check=True)
     assert out.stat().st_size > 10_000
-    again = run_module("training.baselines", *args, "--out", str(sac))
-    assert again.returncode == 2 and "already exists" in again.stderr
+    code, err = call_main(main, *args, "--out", str(sac))
+    assert code == 2 and "already exists" in err
     tiny_sac = [*args, "--eval-episodes", "2", "--hidden-sizes", "32", "32"]
     assert not list(temp.glob("SB3-*"))
     kept = run_module("training.baselines", *tiny_sac, "--out", str(sac), "--resume", check=True)
@@ -75,8 +75,8 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path, monkeypatch
         ("--batch-size", "64", "--batch-size 64 differs from the run's 256"),
         ("--steps", "150", "has reached step 300, at or past --steps 150"),
     ]:
-        refused = run_module("training.baselines", *tiny_sac, flag, value, "--out", str(short), "--resume")
-        assert refused.returncode == 2 and message in refused.stderr and "Traceback" not in refused.stderr
+        code, err = call_main(main, *tiny_sac, flag, value, "--out", str(short), "--resume")
+        assert code == 2 and message in err, err
     assert [int(r["step"]) for r in read_metrics(short)] == [150, 300]
     # No checkpoint yet (stopped before its first evaluation): it starts over.
     (sac / "sac.zip").unlink()
@@ -88,8 +88,8 @@ def test_sac_baseline_runs_and_plots_beside_trfp(tiny_run, tmp_path, monkeypatch
         ("--eval-every", "0", "--eval-every must be at least 1"),
         ("--hidden-sizes", "0", "--hidden-sizes must be positive widths"),
     ]:
-        bad = run_module("training.baselines", *args, flag, value, "--out", str(tmp_path / "bad"))
-        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+        code, err = call_main(main, *args, flag, value, "--out", str(tmp_path / "bad"))
+        assert code == 2 and message in err, err
         assert not (tmp_path / "bad").exists()
 
 
@@ -109,10 +109,11 @@ def zip_tensors(run: Path, member: str) -> dict:
 
 
 def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(tmp_path):
-    whole = tmp_path / "whole"
-    run_module("training.baselines", *LONG, "--out", str(whole), check=True)
-
-    cut = tmp_path / "cut"
+    # The uninterrupted run trains beside the one that is cut (one thread each: the numbers
+    # do not depend on timing).
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    uninterrupted = subprocess.Popen([PYTHON, "-m", "training.baselines", *LONG, "--out", str(whole)], cwd=REPO,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     proc = subprocess.Popen([PYTHON, "-m", "training.baselines", *LONG, "--out", str(cut)], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
@@ -121,8 +122,11 @@ def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(t
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
+        _, whole_err = uninterrupted.communicate(timeout=300)
     finally:
         proc.kill()
+        uninterrupted.kill()
+    assert uninterrupted.returncode == 0, whole_err[-3000:]
     assert proc.returncode == 128 + signal.SIGTERM and "continue with --resume" in err, err[-2000:]
     stopped = load_manifest(cut).step
     assert 300 <= stopped < 900
@@ -163,10 +167,10 @@ def test_the_replayed_buffer_is_the_buffer_the_run_trained_on(tmp_path):
 
 def resume_error(run: Path, *extra: str) -> str:
     """Resume ``run``; it must be refused with one line and exit code 2."""
-    proc = run_module("training.baselines", *LONG, *extra, "--out", str(run), "--resume")
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    lines = [line for line in proc.stderr.strip().splitlines() if line.startswith("error:")]
-    assert len(lines) == 1, proc.stderr
+    code, err = call_main(main, *LONG, *extra, "--out", str(run), "--resume")
+    assert code == 2, err
+    lines = [line for line in err.strip().splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, err
     return lines[0]
 
 

@@ -23,7 +23,7 @@ from training.train import TrainingRun
 
 VARYING = {"perf/wall_time_s", "perf/env_steps_per_s", "perf/updates_per_s"}  # timings differ run to run
 # Long enough that a SIGTERM after the first checkpoint lands mid-run.
-LONG = [*TINY, "--steps", "1500", "--eval-every", "500", "--checkpoint-every", "500", "--seed", "1", "--threads", "1"]
+LONG = [*TINY, "--steps", "900", "--eval-every", "300", "--checkpoint-every", "300", "--seed", "1", "--threads", "1"]
 
 
 def tensors_equal(a, b) -> bool:
@@ -46,10 +46,11 @@ def portable_copy(run: Path, dest: Path) -> Path:
 
 
 def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(tmp_path):
-    whole = tmp_path / "whole"
-    run_module("training.train", *LONG, "--out", str(whole), check=True)
-
-    cut = tmp_path / "cut"
+    # The uninterrupted run trains beside the one that is cut (one thread each: the numbers
+    # do not depend on timing).
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    uninterrupted = subprocess.Popen([PYTHON, "-m", "training.train", *LONG, "--out", str(whole)], cwd=REPO,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     proc = subprocess.Popen([PYTHON, "-m", "training.train", *LONG, "--out", str(cut)], cwd=REPO,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
@@ -58,11 +59,14 @@ def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(t
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
+        _, whole_err = uninterrupted.communicate(timeout=300)
     finally:
         proc.kill()
+        uninterrupted.kill()
+    assert uninterrupted.returncode == 0, whole_err[-3000:]
     assert proc.returncode == 128 + signal.SIGTERM and "continue with --resume" in err
     stopped = load_manifest(cut).step
-    assert 500 <= stopped < 1500
+    assert 300 <= stopped < 900
     # Another folder holding only the portable part; the original run folder is gone.
     fresh = portable_copy(cut, tmp_path / "elsewhere" / "run")
     shutil.rmtree(cut)
@@ -71,7 +75,7 @@ def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(t
 
     a, manifest_a = load_checkpoint(whole)
     b, manifest_b = load_checkpoint(fresh)
-    assert a.step == b.step == 1500 and a.episodes == b.episodes and a.updates == b.updates
+    assert a.step == b.step == 900 and a.episodes == b.episodes and a.updates == b.updates
     assert tensors_equal(a.agent, b.agent)  # the same updates, to the last bit
     assert torch.equal(a.torch_rng, b.torch_rng) and a.action_space_rng == b.action_space_rng
     config = TrainConfig.from_dict(a.config)
@@ -79,7 +83,7 @@ def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(t
         buffer_observations(whole, config.env, config.buffer_size),
         buffer_observations(fresh, config.env, config.buffer_size),
     )
-    first_a, first_b = manifest_a.chunks[0], manifest_b.chunks[0]  # both runs' steps 0-500
+    first_a, first_b = manifest_a.chunks[0], manifest_b.chunks[0]  # both runs' steps 0-300
     assert (first_a.end, first_a.transitions_sha256) == (first_b.end, first_b.transitions_sha256)
     assert manifest_b.resumes[0]["step"] == stopped and manifest_b.resumes[0]["reproduced"] is True
     strip = lambda run: [{k: v for k, v in r.items() if k not in VARYING} for r in read_metrics(run)]  # noqa: E731

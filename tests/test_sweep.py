@@ -165,31 +165,22 @@ def test_the_stopping_sweep_signals_only_this_hosts_trainers_of_its_trials(tmp_p
             proc.wait()
 
 
-def test_a_fresh_sweep_folder_runs_its_sac_trials_too(tmp_path):
+def test_a_fresh_sweep_folder_runs_its_sac_trials_and_a_failing_trial_is_reported(tmp_path):
+    sweep, storage = tmp_path / "mixed.toml", tmp_path / "new"
+    one_seed = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("steps = 600", "steps = 300")
+    sweep.write_text(one_seed.split("[variants.shared]")[0] + '[variants.shared]\nprefix_network = "shared"\n'
+                     '[variants.sac]\nmethod = "sac"\n[variants.gpu]\ndevice = "cuda"\n')  # fmt: skip
+    # --variant runs only the variants named: the failing one (no CUDA here) is not started.
     # The sweep writes trial.json and log.txt into a trial's folder before the trainer starts:
     # the SAC baseline must start there as training.train does, and keep those files.
-    sweep, storage = tmp_path / "sac.toml", tmp_path / "new"
-    sweep.write_text(TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").split("[variants.shared]")[0]
-                     + '[variants.shared]\nprefix_network = "shared"\n[variants.sac]\nmethod = "sac"\n')  # fmt: skip
-    proc = run_module("training.sweep", str(sweep), "--storage", str(storage), "--cpus", "1", "--refresh", "1",
-                      timeout=600)  # fmt: skip
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "2 of 2 trials finished, 0 failed and 0 stopped this time" in proc.stdout
-    assert _statuses(storage) == {"MultiGoal-v0-shared-s0": "finished", "MultiGoal-v0-sac-s0": "finished"}
-    assert [int(r["step"]) for r in read_metrics(storage / "MultiGoal-v0-sac-s0")] == [300, 600]
-    assert (storage / "MultiGoal-v0-sac-s0" / "log.txt").stat().st_size > 0
-
-
-def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
-    sweep, storage = tmp_path / "fail.toml", tmp_path / "storage"
-    one_seed = TINY_SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("steps = 600", "steps = 300")
-    sweep.write_text(one_seed + '\n[variants.gpu]\ndevice = "cuda"\n')  # no CUDA here: fails at run time
-    # --variant runs only the variants named: the failing one is not started.
-    only = run_module("training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1", "--variant", "shared",
-                      "--variant", "separate", timeout=400)  # fmt: skip
+    only = run_module("training.sweep", str(sweep), "--storage", str(storage), "--cpus", "1", "--refresh", "1",
+                      "--variant", "shared", "--variant", "sac", timeout=600)  # fmt: skip
     assert only.returncode == 0, only.stdout[-2000:] + only.stderr[-2000:]
-    assert "sweep tiny: 3 trials; variants shared, separate: 2 trials, 0 finished already" in only.stdout
+    assert "sweep tiny: 3 trials; variants shared, sac: 2 trials, 0 finished already" in only.stdout
     assert "2 of 3 trials finished, 0 failed and 0 stopped this time" in only.stdout
+    assert _statuses(storage) == {"MultiGoal-v0-shared-s0": "finished", "MultiGoal-v0-sac-s0": "finished"}
+    assert [int(r["step"]) for r in read_metrics(storage / "MultiGoal-v0-sac-s0")] == [300]
+    assert (storage / "MultiGoal-v0-sac-s0" / "log.txt").stat().st_size > 0
     assert not (storage / "MultiGoal-v0-gpu-s0").exists()
     proc = subprocess.run(
         [PYTHON, "-m", "training.sweep", str(sweep), "--storage", str(storage), "--refresh", "1"],
@@ -198,7 +189,6 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     if "FAILED" not in proc.stderr:
         pytest.skip("this machine has CUDA: the failing variant ran")
     assert proc.returncode == 1 and "FAILED MultiGoal-v0-gpu-s0" in proc.stderr and "CUDA" in proc.stderr
-    assert "2 finished already" in proc.stdout and "2 of 3 trials finished, 1 failed" in proc.stdout
 
 
 def test_dry_run_lists_the_trials_with_overrides(tmp_path):

@@ -60,46 +60,16 @@ def test_service_bench_runs_every_case_without_errors(model_dir):
     assert load.returncode == 0 and "0 errors" in load.stdout, load.stdout + load.stderr
 
 
-def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir):
-    proc = run_module("tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20")
-    assert proc.returncode == 0, proc.stderr
-    from tools.serve_bench import BATCH_CASES, OVERHEAD_GOALS
-
-    lines = proc.stdout.splitlines()
-    for label, *_ in OVERHEAD_GOALS:
-        assert sum(line.strip().startswith(f"{label}: ") for line in lines) == 1, proc.stdout
-    assert lines[1].startswith("CPU: ") and " CPUs, flags " in lines[1], lines[1]
-    for line in (
-        "HTTP /act ",
-        "FastAPI echo ",
-        "FastAPI echo + pause ",
-        "gRPC ModelInfer ",
-        "grpc.aio echo ",
-        "grpc.aio echo + pause ",
-        "FastAPI echo + model call ",
-        "grpc.aio echo + model call ",
-        "in-process policy.act ",
-        "p50 beyond the echo and the in-process call: HTTP ",
-        "the model call inside the echoes: HTTP ",
-        "p50 beyond the echo that makes the model call: HTTP ",
-        "a pause of the call's p50 costs the echoes beyond itself: HTTP ",
-        "ASGI apps in process",
-        "inside the service's ASGI requests",
-        "gRPC handlers in process",
-        "inside the service's gRPC requests",
-    ):
-        assert any(line in row for row in lines), (line, proc.stdout)
-    batch_rows = [row for row in lines if row.lstrip().startswith("256x4")]
-    # the served cases, then the in-process call without and with a seed
-    assert len(batch_rows) == len(BATCH_CASES) + 2, proc.stdout
-    assert sum("seed=0" in row for row in batch_rows) == 3 and all("obs/s" in row for row in batch_rows), proc.stdout
-
+def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir, capsys):
+    # One real run (--json, --pin); its text report is the same figures through print_overhead.
     proc = run_module(
         "tools.serve_bench", "--overhead", "--model-dir", str(model_dir), "--requests", "20", "--json", "--pin"
     )
     assert proc.returncode == 0, proc.stderr
     assert "servers on CPU" in proc.stderr or "not pinned" in proc.stderr, proc.stderr
     figures = json.loads(proc.stdout)
+    from tools.serve_bench import BATCH_CASES, OVERHEAD_GOALS, print_overhead
+
     assert figures["cpu"]["model"] and figures["cpu"]["cpus"] >= 1 and isinstance(figures["cpu"]["flags"], list)
     single = ("http", "http_echo", "http_echo_paused", "http_echo_model", "grpc", "grpc_echo", "grpc_echo_paused")
     single += ("grpc_echo_model", "in_process")
@@ -123,6 +93,37 @@ def test_service_bench_overhead_reports_every_goal_over_http_and_grpc(model_dir)
         app = figures[path]
         assert 0 < app["echo"] and 0 < app["service_no_compute"] < app["service"] * 2, (path, app)
         assert 0 < app["compute"] < app["service"], (path, app)  # the ONNX call is timed inside the request
+
+    print_overhead(figures)
+    text = capsys.readouterr().out
+    lines = text.splitlines()
+    for label, *_ in OVERHEAD_GOALS:
+        assert sum(line.strip().startswith(f"{label}: ") for line in lines) == 1, text
+    assert lines[1].startswith("CPU: ") and " CPUs, flags " in lines[1], lines[1]
+    for line in (
+        "HTTP /act ",
+        "FastAPI echo ",
+        "FastAPI echo + pause ",
+        "gRPC ModelInfer ",
+        "grpc.aio echo ",
+        "grpc.aio echo + pause ",
+        "FastAPI echo + model call ",
+        "grpc.aio echo + model call ",
+        "in-process policy.act ",
+        "p50 beyond the echo and the in-process call: HTTP ",
+        "the model call inside the echoes: HTTP ",
+        "p50 beyond the echo that makes the model call: HTTP ",
+        "a pause of the call's p50 costs the echoes beyond itself: HTTP ",
+        "ASGI apps in process",
+        "inside the service's ASGI requests",
+        "gRPC handlers in process",
+        "inside the service's gRPC requests",
+    ):
+        assert any(line in row for row in lines), (line, text)
+    batch_rows = [row for row in lines if row.lstrip().startswith("256x4")]
+    # the served cases, then the in-process call without and with a seed
+    assert len(batch_rows) == len(BATCH_CASES) + 2, text
+    assert sum("seed=0" in row for row in batch_rows) == 3 and all("obs/s" in row for row in batch_rows), text
 
 
 def test_the_echoes_make_the_request_s_model_call_when_asked(model_dir, monkeypatch):
