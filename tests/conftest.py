@@ -65,6 +65,14 @@ def call_main(main, *args: str) -> tuple[int, str]:
     return code, err.getvalue()
 
 
+def start_module(module: str, *args: str) -> subprocess.Popen:
+    """Start ``python -m module args`` from the repository root (stderr piped, as text),
+    for a command that runs beside the test's others."""
+    return subprocess.Popen(
+        [PYTHON, "-m", module, *args], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory) -> Path:
     """A finished tiny MultiGoal-v0 run folder, trained by the real command line."""

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tests.conftest import PYTHON, REPO, call_main, run_module
+from tests.conftest import PYTHON, REPO, call_main, run_module, start_module
 from training.baselines import SACRun, main
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_manifest
 from training.run.config import TrainConfig
@@ -112,8 +112,7 @@ def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(t
     # The uninterrupted run trains beside the one that is cut (one thread each: the numbers
     # do not depend on timing).
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    uninterrupted = subprocess.Popen([PYTHON, "-m", "training.baselines", *LONG, "--out", str(whole)], cwd=REPO,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    uninterrupted = start_module("training.baselines", *LONG, "--out", str(whole))
     proc = subprocess.Popen([PYTHON, "-m", "training.baselines", *LONG, "--out", str(cut)], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from model_format import load_card
-from tests.conftest import PYTHON, REPO, TINY, run_module, serve
+from tests.conftest import PYTHON, REPO, TINY, run_module, serve, start_module
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_manifest
 from training.run.config import TrainConfig
 from training.run.metrics import read_metrics
@@ -49,8 +49,7 @@ def test_sigterm_and_resume_in_a_fresh_folder_continue_as_an_uninterrupted_run(t
     # The uninterrupted run trains beside the one that is cut (one thread each: the numbers
     # do not depend on timing).
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    uninterrupted = subprocess.Popen([PYTHON, "-m", "training.train", *LONG, "--out", str(whole)], cwd=REPO,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    uninterrupted = start_module("training.train", *LONG, "--out", str(whole))
     proc = subprocess.Popen([PYTHON, "-m", "training.train", *LONG, "--out", str(cut)], cwd=REPO,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:

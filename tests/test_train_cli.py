@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from envs import make_env, run_episodes
-from tests.conftest import TINY, run_module
+from tests.conftest import TINY, run_module, start_module
 from training.run.checkpoint import load_checkpoint
 from training.run.config import TrainConfig
 from training.run.metrics import read_metrics
@@ -49,14 +49,20 @@ def test_help_lists_every_hyperparameter():
 
 
 def test_same_seed_gives_the_same_numbers(tmp_path):
-    rows = []
-    for name in ("a", "b"):
-        run_module("training.train", *TINY, "--seed", "3", "--threads", "1", "--out", str(tmp_path / name), check=True)
-        rows.append([{k: v for k, v in r.items() if k not in VARYING} for r in read_metrics(tmp_path / name)])
+    # The two runs train side by side, one thread each.
+    args = [*TINY, "--seed", "3", "--threads", "1"]
+    runs = [start_module("training.train", *args, "--out", str(tmp_path / name)) for name in ("a", "b")]
+    for proc in runs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-3000:]
+    rows = [[{k: v for k, v in r.items() if k not in VARYING} for r in read_metrics(tmp_path / n)] for n in "ab"]
     assert rows[0] == rows[1]
 
 
 def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
+    # A new run with the default (auto) trains beside the rest of the test.
+    auto = tmp_path / "auto"
+    auto_run = start_module("training.train", *TINY, "--steps", "200", "--out", str(auto))
     out = tmp_path / "run"
     run_module("training.train", *TINY, "--steps", "200", "--precision", "bf16", "--out", str(out), check=True)
     assert json.loads((out / "config.json").read_text())["precision"] == "bf16"
@@ -75,9 +81,9 @@ def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
     assert json.loads((out / "config.json").read_text())["precision"] == "fp32"
     assert load_checkpoint(out)[0].step == 600
     assert len(json.loads((out / "config.json").read_text())["precision_changes"]) == 1
-    # A new run with the default picks bf16 where the CPU multiplies it in hardware.
-    auto = tmp_path / "auto"
-    run_module("training.train", *TINY, "--steps", "200", "--out", str(auto), check=True)
+    # The new run with the default picks bf16 where the CPU multiplies it in hardware.
+    _, err = auto_run.communicate(timeout=300)
+    assert auto_run.returncode == 0, err[-3000:]
     from training.algo.precision import cpu_bf16_matmul
 
     expected = "bf16" if cpu_bf16_matmul() else "fp32"
