@@ -349,8 +349,9 @@ def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list
 
     - a step uses the second-order solver (Heun, if the sampler's solver is Heun) only when
       it ends inside the ODE prefix ``[0, (K-L)/K]``, where flow straightening trains the
-      field; a step ending later is an Euler step, so the field is never evaluated at
-      times nothing trained (e.g. one-step sampling is one Euler step from t=0, dt=1);
+      field, and adds no noise; a step ending later is an Euler step, so the field is never
+      evaluated at times nothing trained (e.g. one-step sampling is one Euler step from
+      t=0, dt=1, unless L=0 makes the whole interval the prefix);
     - ``stochastic``: the last ``min(L, n_steps)`` steps add ``sigma * eps`` (the
       training sampler when ``n_steps == K``); otherwise the tail is dropped (Sec. 4.5);
     - a step that starts inside the prefix (``t0 < (K-L)/K``) is a prefix step: with a
@@ -365,9 +366,11 @@ def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list
     plan = []
     for i in range(n_steps):
         t0, t1 = i / n_steps, (i + 1) / n_steps
-        heun = sampler.solver == "heun" and t1 <= prefix_end + TIME_TOLERANCE
         noisy = i >= n_steps - n_noisy
-        # A noisy step needs sigma, which only v_sde has.
+        # A noisy step is the tail's Euler transition (Eq. hybrid_transition), even where a
+        # step count other than K ends it inside the prefix; it needs sigma, which only
+        # v_sde has.
+        heun = sampler.solver == "heun" and t1 <= prefix_end + TIME_TOLERANCE and not noisy
         plan.append(Step(t0, t1, heun, noisy=noisy, prefix=t0 < prefix_end - TIME_TOLERANCE and not noisy))
     return plan
 

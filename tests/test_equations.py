@@ -109,6 +109,18 @@ def test_transport_plan_prefix_heun_tail_euler_and_one_step_euler():
     assert gradient_cut(4, 1) == 3 and gradient_cut(4, 0) == 3 and gradient_cut(4, 2) == 2
 
 
+def test_a_noisy_step_is_an_euler_step_even_inside_the_prefix():
+    # K=8, L=2 sampled in 4 stochastic steps: the noisy steps 2 and 3 start at 0.5 and 0.75,
+    # step 2 ends at the prefix's end (0.75). The tail transition (Eq. hybrid_transition) is
+    # an Euler step plus noise, so neither is Heun, and the tail sampler accepts the plan.
+    spec = SamplerSpec(steps=8, tail=2, solver="heun", default_candidates=1)
+    plan = transport_plan(4, spec, stochastic=True)
+    assert [(s.second_order, s.noisy) for s in plan] == [(True, False), (True, False), (False, True), (False, True)]
+    field = lambda obs, u, t: (torch.ones_like(u), torch.zeros_like(u))  # noqa: E731 - v = 1, sigma = 1
+    u, _, _ = stochastic_tail(field, None, torch.zeros(3, 2), plan, torch.zeros(4, 3, 2))
+    torch.testing.assert_close(u, torch.ones(3, 2))  # v = 1 integrated over [0, 1]
+
+
 def test_mish_matches_torch_and_its_gradient_is_right():
     x = torch.linspace(-30, 30, 2001, dtype=torch.float64, requires_grad=True)
     torch.testing.assert_close(mish(x), F.mish(x))

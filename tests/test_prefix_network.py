@@ -8,16 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from model_format import SamplerSpec, read_card, transport_plan
+from model_format import POLICY_FILE, SamplerSpec, read_card, transport_plan
 from model_format.runtime import OnnxPolicy
-from tests.conftest import REPO, TINY, run_module
+from tests.conftest import REPO, SERVED_MODEL, TINY, run_module
 from tests.test_export import _torch_candidates
-from training.algo.agent import TRFPAgent
+from training.algo.agent import TRFPAgent, build_sampler
 from training.algo.buffer import ReplayBuffer
 from training.algo.diagnostics import MC_SAMPLES, action_log_densities, action_log_density_samples, diagnostics
 from training.algo.flow import integrate, standard_normal_log_prob
 from training.algo.networks import VelocityFields
-from training.export import build_networks
+from training.algo.onnx_graphs import policy_model
+from training.export import PARITY_TOLERANCE, build_networks, check_parity
 from training.run.checkpoint import load_checkpoint
 from training.run.config import TrainConfig
 from training.run.metrics import read_metrics
@@ -48,6 +49,19 @@ def test_step_rule_assigns_prefix_steps_to_v_ode():
     assert [s.prefix for s in transport_plan(1, spec, stochastic=False)] == [True]  # one-step: v_ode at t=0
     assert [s.prefix for s in transport_plan(1, spec, stochastic=True)] == [False]  # a noisy step needs sigma
     assert [s.prefix for s in transport_plan(8, spec, stochastic=False)] == [True] * 6 + [False] * 2
+
+
+@pytest.mark.parametrize("flow_steps", [1, 2, 4])
+def test_an_all_tail_sampler_with_a_separate_prefix_exports_with_parity(flow_steps):
+    # L = K leaves no prefix: every step is v_sde's, the one-step graph's included.
+    config = TrainConfig(hidden_sizes=(16, 16), prefix_network="separate", flow_steps=flow_steps, tail_steps=flow_steps)
+    card = read_card(SERVED_MODEL)  # MultiGoal-v0: 2-d observations and actions
+    card = card.model_copy(update={"sampler": build_sampler(config)})
+    low, high = np.array(card.action.low), np.array(card.action.high)
+    agent = TRFPAgent(config, card.obs_dim, low, high, torch.device("cpu"))
+    _perturb(agent.ode_actor)  # v_ode far from v_sde: a step given the wrong field shows
+    blobs = {POLICY_FILE: policy_model(agent.fields, agent.critic, card, {}).SerializeToString()}
+    assert check_parity(agent.fields, agent.critic, card, blobs) < PARITY_TOLERANCE
 
 
 def test_separate_prefix_needs_a_tail():

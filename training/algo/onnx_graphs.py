@@ -315,15 +315,17 @@ def _transport_step(
 
 
 def _one_step(
-    g: GraphBuilder, ode_w: ActorWeights, card: ModelCard, obs_rep: str, u0: str, ones_col: str
+    g: GraphBuilder, ode_w: ActorWeights, sde_w: ActorWeights, card: ModelCard, obs_rep: str, u0: str, ones_col: str
 ) -> GraphBuilder:
     """``steps == 1`` (one-step sampling, what a control loop runs) without the Loop: a flat
-    branch with the one prefix step from t = 0 to 1, ~0.05 ms cheaper per call here."""
+    branch with the one step from t = 0 to 1, ~0.05 ms cheaper per call here. It is a
+    prefix step (v_ode) unless L = K leaves no prefix (``transport_plan``'s rule)."""
     f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
     single = g.sub()
-    v_one = ode_w.velocity(single, obs_rep, u0, single.op("Mul", [ones_col, f32("zero_f", 0.0)]))
+    field = ode_w if card.sampler.prefix_end > TIME_TOLERANCE else sde_w
+    v_one = field.velocity(single, obs_rep, u0, single.op("Mul", [ones_col, f32("zero_f", 0.0)]))
     if card.sampler.solver == "heun" and 1.0 <= card.sampler.prefix_end + TIME_TOLERANCE:  # Heun only in the prefix
-        v_end = ode_w.velocity(single, obs_rep, single.op("Add", [u0, v_one]), ones_col)
+        v_end = field.velocity(single, obs_rep, single.op("Add", [u0, v_one]), ones_col)
         v_one = single.op("Mul", [single.op("Add", [v_one, v_end]), f32("half_one", 0.5)])
     single.nodes.append(helper.make_node("Add", [u0, v_one], ["u_one"]))
     return single
@@ -375,7 +377,7 @@ def policy_model(
     b, n, obs_rep, u0, ones_col = _candidate_rows(g, card.obs_dim, card.act_dim)
     dt = g.op("Div", [g.const("one_f", np.array(1.0, np.float32)), g.op("Cast", ["steps"], to=FLOAT)])
     body = _transport_step(g, sde_w, ode_w, fields.separate, card, dt, obs_rep, ones_col)
-    single = _one_step(g, ode_w, card, obs_rep, u0, ones_col)
+    single = _one_step(g, ode_w, sde_w, card, obs_rep, u0, ones_col)
     multi = g.sub()
     multi.nodes.append(helper.make_node("Loop", ["steps", "", u0], ["u_loop"], body=body))
     u_end = g.op(
