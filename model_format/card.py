@@ -284,13 +284,16 @@ def write_model_folder(dest: Path | str, card: ModelCard, onnx_bytes: dict[str, 
     """Write a complete model folder atomically and return the card with file hashes.
 
     Files go to a temporary sibling folder first, which is then renamed onto ``dest``; an
-    existing folder at ``dest`` is replaced only once the new one is complete, so a
-    reader never sees a half-written folder.
+    existing model folder at ``dest`` is replaced only once the new one is complete, so a
+    reader never sees a half-written folder. Anything else at ``dest`` (a file, a run
+    folder, any folder without a card) is refused with ``FileExistsError``, untouched.
     """
     dest = Path(dest)
     missing = set(card.onnx_files) - set(onnx_bytes)
     if missing:
         raise ValueError(f"missing ONNX files: {sorted(missing)}")
+    if (dest.exists() or dest.is_symlink()) and not (dest.is_dir() and (dest / CARD_FILE).is_file()):
+        raise FileExistsError(f"{dest} exists and is not a model folder (no {CARD_FILE}); nothing was written")
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
     try:

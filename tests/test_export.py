@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import shutil
 
 import numpy as np
@@ -11,7 +13,7 @@ import torch
 
 from model_format import read_card, transport_plan
 from model_format.runtime import OnnxPolicy
-from tests.conftest import run_module
+from tests.conftest import call_main, run_module
 from training.algo.flow import score_candidates
 from training.export import build_networks, export_run, parity_gap
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
@@ -89,7 +91,7 @@ def test_default_size_model_is_well_under_two_megabytes(tmp_path):
     run = tmp_path / "run"
     args = ["--env", "Walker2d-v5", "--steps", "40", "--learning-starts", "30", "--eval-every", "40"]
     run_module("training.train", *args, "--eval-episodes", "1", "--out", str(run), check=True)
-    card = export_run(run, tmp_path / "Walker2d-v5")
+    _, card = export_run(run, tmp_path / "Walker2d-v5")
     sizes = {name: (tmp_path / "Walker2d-v5" / name).stat().st_size for name in card.files}
     assert max(sizes.values()) < 2_000_000, sizes
     assert card.obs_dim == 17 and card.act_dim == 6
@@ -145,6 +147,29 @@ def test_failed_export_keeps_the_existing_model(tiny_run, tiny_model, tmp_path):
     assert proc.returncode == 2 and (out / "model.json").read_text() == before
 
 
+def test_an_out_that_is_not_a_model_folder_is_refused_and_left_whole(tiny_run, tiny_model, tmp_path):
+    from training.export import main
+
+    notes = tmp_path / "notes"  # a user's folder
+    notes.mkdir()
+    (notes / "todo.txt").write_text("keep me")
+    afile = tmp_path / "afile"
+    afile.write_text("keep me too")
+    run_files = sorted(p.name for p in tiny_run.iterdir())
+    for out in (notes, afile, tiny_run):  # the run folder itself given as --out
+        code, err = call_main(main, str(tiny_run), "--out", str(out))
+        assert code == 2 and f"--out {out} exists and is not a model folder (no model.json)" in err, err
+    assert (notes / "todo.txt").read_text() == "keep me" and afile.read_text() == "keep me too"
+    assert sorted(p.name for p in tiny_run.iterdir()) == run_files
+    assert not list(tmp_path.glob(".*tmp-*"))  # no temporary folder left behind
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model, model)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main([str(tiny_run), "--out", str(model)]) == 0  # a model folder is replaced whole
+    assert "replacing the model folder that was there" in out.getvalue()
+
+
 def test_critic_with_its_own_sizes_exports_with_parity(tmp_path):
     from tests.conftest import TINY
 
@@ -162,7 +187,7 @@ def test_critic_with_its_own_sizes_exports_with_parity(tmp_path):
         str(run),
         check=True,
     )
-    card = export_run(run, tmp_path / "m")  # export itself checks ONNX against PyTorch
+    _, card = export_run(run, tmp_path / "m")  # export itself checks ONNX against PyTorch
     assert card.training.config["critic_hidden_sizes"] == [16, 16, 16]
     policy = OnnxPolicy(tmp_path / "m")
     assert policy.act(np.zeros((2, 2), np.float32), 1, 4).actions.shape == (2, 2)

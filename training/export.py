@@ -28,6 +28,7 @@ import torch
 from envs import UsageError
 from model_format import (
     ACTOR_FILE,
+    CARD_FILE,
     CRITIC_FILE,
     POLICY_FILE,
     PREFIX_ACTOR_FILE,
@@ -171,10 +172,18 @@ def export_state(
     return write_model_folder(out, card, blobs)
 
 
-def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> ModelCard:
-    """Export ``run_dir`` to the model folder ``out``; returns the written card."""
+def export_run(run_dir: Path, out: Path | None = None, allow_unfinished: bool = False) -> tuple[Path, ModelCard]:
+    """Export ``run_dir`` to the model folder ``out`` (default ``models/ENV_ID``); returns
+    the folder and the written card. ``out`` may be an existing model folder (replaced
+    whole once the new one is complete), not any other path."""
     config, state = load_run(run_dir, allow_unfinished)
-    return export_state(config, state, out)
+    out = Path("models") / config.env if out is None else out
+    try:
+        return out, export_state(config, state, out)
+    except FileExistsError as exc:
+        raise UsageError(f"--out {exc}") from None
+    except OSError as exc:
+        raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
 
 
 BEST_DIR = "best"
@@ -207,16 +216,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        if args.out is None:
-            if not (args.run_dir / CONFIG_FILE).exists():
-                raise UsageError(f"{args.run_dir} is not a run folder (no {CONFIG_FILE})")
-            args.out = Path("models") / load_config(args.run_dir).env
-        card = export_run(args.run_dir, args.out, args.allow_unfinished)
+        replacing = args.out is not None and (args.out / CARD_FILE).is_file()
+        out, card = export_run(args.run_dir, args.out, args.allow_unfinished)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    sizes = ", ".join(f"{n} {(args.out / n).stat().st_size / 1e6:.2f} MB" for n in card.files)
-    print(f"wrote {args.out} ({sizes})")
+    sizes = ", ".join(f"{n} {(out / n).stat().st_size / 1e6:.2f} MB" for n in card.files)
+    print(f"wrote {out} ({sizes})" + (", replacing the model folder that was there" if replacing else ""))
     return 0
 
 
