@@ -196,3 +196,19 @@ def test_a_corrupt_or_old_checkpoint_is_refused_with_one_line(tmp_path):
     shutil.copy2(run / "config.json", old / "config.json")
     line = resume_error(old)
     assert "older checkpoint format" in line and "no longer reads" in line
+
+
+def test_a_training_train_folder_is_never_started_over_as_a_sac_run(tiny_run, tmp_path):
+    # training.train's folder with no checkpoint yet (stopped before the first): resuming it
+    # as a baseline would start over and clobber its config.json and metrics.csv.
+    run = tmp_path / "trfp"
+    run.mkdir()
+    for name in ("config.json", "metrics.csv"):
+        shutil.copy2(tiny_run / name, run / name)
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    line = resume_error(run)
+    assert "config.json is not a SAC baseline's config (a training.train run?)" in line, line
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    # A bad device is refused before any folder is made.
+    code, err = call_main(main, *LONG, "--device", "bogus", "--out", str(tmp_path / "new"))
+    assert code == 2 and "--device must be auto, cpu, cuda, cuda:N or mps" in err and not (tmp_path / "new").exists()

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
+import re
 import shutil
 
 import numpy as np
@@ -10,7 +13,7 @@ import pytest
 import torch
 
 from envs import make_env, run_episodes
-from tests.conftest import TINY, run_module, start_module
+from tests.conftest import TINY, call_main, run_module, start_module
 from training.run.checkpoint import load_checkpoint
 from training.run.config import TrainConfig
 from training.run.metrics import read_metrics
@@ -108,6 +111,54 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, message
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("seed", -1, "--seed must be an integer from 0 to 4294967295"),
+        ("seed", 10**20, "--seed must be an integer from 0 to 4294967295"),
+        ("critic_lr", math.nan, "learning rates (--actor-lr, --critic-lr, --alpha-lr) must be positive finite"),
+        ("alpha_lr", math.inf, "learning rates"),
+        ("init_alpha", math.inf, "--init-alpha must be a positive finite number"),
+        ("fm_weight", math.nan, "--fm-weight must be a finite number"),
+        ("target_entropy", math.nan, "--target-entropy must be a finite number"),
+        ("hidden_sizes", (10**12,), "--hidden-sizes must be positive widths, at most 65536"),
+        ("device", "bogus", "--device must be auto, cpu, cuda, cuda:N or mps"),
+    ],
+)
+def test_values_that_would_fail_later_are_refused_by_name(field, value, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        dataclasses.replace(TrainConfig(), **{field: value}).validate()
+
+
+def test_an_out_that_cannot_be_a_run_folder_is_one_line(tiny_model, tmp_path):
+    from training.train import main
+
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    for out, message in [(afile, "is a file, not a run folder"), (tiny_model, "is a model folder")]:
+        for resume in ([], ["--resume"]):
+            code, err = call_main(main, *TINY, "--out", str(out), *resume)
+            assert code == 2 and message in err, err
+    assert afile.read_text() == "keep me" and sorted(p.name for p in tiny_model.iterdir()) == sorted(
+        ["model.json", "actor.onnx", "critic.onnx", "policy.onnx"]
+    )
+
+
+def test_a_damaged_config_is_refused_on_resume_naming_the_file(tiny_run, tmp_path):
+    from training.train import main
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    for text, message in [
+        ("[1, 2]", "is not a training.train run's config (a config is a mapping of fields, got list)"),
+        ('{"hidden_sizes": 5}', "config key 'hidden_sizes' must be a list of integers, got 5"),
+        ("{not json", "config.json is not valid JSON"),
+    ]:
+        (run / "config.json").write_text(text)
+        code, err = call_main(main, *TINY, "--out", str(run), "--resume")
+        assert code == 2 and message in err, err
 
 
 def test_resume_with_another_config_is_refused_and_changes_nothing(tiny_run):

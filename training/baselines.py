@@ -75,7 +75,7 @@ from training.run.checkpoint import (
 )
 from training.run.config import CONFIG_FILE, SAC_FLAGS, TrainConfig, check_flags, fixed_field_changes
 from training.run.eval_protocols import EVAL_SEED_OFFSET
-from training.run.files import atomic_open, atomic_write_text
+from training.run.files import atomic_open, atomic_write_text, check_run_folder, make_run_folder
 from training.run.metrics import METRICS_FILE, MetricsCSV, read_metrics, truncate_metrics
 from training.run.replay import replay
 from training.run.stop import StopRequest
@@ -228,6 +228,10 @@ def _check_resumable(out: Path, record: dict) -> None:
         saved = json.loads((out / CONFIG_FILE).read_text())
     except (OSError, ValueError) as exc:
         raise UsageError(f"{out}/{CONFIG_FILE} is not readable ({exc}); remove {out} to start over") from None
+    if not isinstance(saved, dict) or saved.get("algorithm") != ALGORITHM:
+        raise UsageError(
+            f"{out}/{CONFIG_FILE} is not a SAC baseline's config (a training.train run?); choose another --out"
+        )
     changed = fixed_field_changes(saved, record)
     if changed:
         field, flag = changed[0], "--" + changed[0].replace("_", "-")
@@ -276,6 +280,7 @@ class SACRun:
         self.config, self.out = config, out
         self.record = run_record(config, command)
         self.resuming, self.finished_row = False, None
+        check_run_folder(out)
         if out.exists() and any(out.iterdir()):
             if not resume:
                 raise UsageError(f"run folder {out} already exists; choose another --out (or pass --resume)")
@@ -400,7 +405,7 @@ class SACRun:
         flush_subnormals()  # SB3's torch too (training.algo.numerics)
         if config.threads:
             torch.set_num_threads(config.threads)
-        out.mkdir(parents=True, exist_ok=True)
+        make_run_folder(out)
         if self.resuming:
             self.restore()
             truncate_metrics(out, self.model.num_timesteps)

@@ -52,6 +52,7 @@ from training.run.checkpoint import (
 )
 from training.run.config import TrainConfig, add_config_arguments, config_differences, config_from_args
 from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
+from training.run.files import check_run_folder, make_run_folder
 from training.run.metrics import MetricsCSV, truncate_metrics
 from training.run.replay import replay
 from training.run.stop import StopRequest
@@ -85,6 +86,7 @@ def resolve_device(name: str) -> torch.device:
 
 def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> bool:
     """Check the run folder against ``--resume``; return whether to resume from it."""
+    check_run_folder(out)
     if not resume:
         if out.exists() and any(out.iterdir()):
             raise UsageError(f"run folder {out} already exists; pass --resume to continue it or choose another --out")
@@ -280,7 +282,7 @@ class TrainingRun:
     def run(self) -> dict:
         """Train to ``config.steps`` (or a stop signal); returns the last evaluation."""
         config, out = self.config, self.out
-        out.mkdir(parents=True, exist_ok=True)
+        make_run_folder(out)
         changes = load_precision_changes(out) if self.resuming else []
         if self.resuming:
             self.restore()

@@ -77,10 +77,18 @@ def _read_config(run_dir: Path) -> dict:
 
 
 def load_config(run_dir: Path) -> TrainConfig:
-    """Read ``config.json`` of a run folder."""
-    data = _read_config(run_dir)
-    data.pop(PRECISION_CHANGES, None)
-    return TrainConfig.from_dict(data)
+    """Read ``config.json`` of a run folder; a missing, unreadable or malformed one is a
+    ``ValueError`` (naming the file where it cannot be read)."""
+    path = run_dir / CONFIG_FILE
+    try:
+        data = _read_config(run_dir)
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{path} is not valid JSON ({exc})") from None
+    if isinstance(data, dict):
+        data.pop(PRECISION_CHANGES, None)
+    return TrainConfig.from_dict(data)  # its errors name the key; callers name the file
 
 
 def load_precision_changes(run_dir: Path) -> list[dict]:

@@ -8,10 +8,35 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import math
+import re
+import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 CONFIG_FILE = "config.json"  # a run folder's config, written by training.train
+MAX_SEED = 2**32 - 1  # numpy's and the envs' seed range; torch takes it too
+MAX_WIDTH = 1 << 16  # widest hidden layer accepted (a typo of extra digits is refused, not allocated)
+
+
+def read_config_json(run_dir: Path) -> dict:
+    """A run folder's ``config.json`` as a JSON object (any trainer's: TRFP or the SAC
+    baseline), ``{}`` where there is none; unreadable, not JSON, or not an object is a
+    ``ValueError`` naming the file."""
+    path = run_dir / CONFIG_FILE
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{path} is not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a JSON object of fields")
+    return data
 
 
 def _opt(default, help: str, **kw):  # noqa: A002 - mirrors argparse's name
@@ -81,7 +106,14 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the flag to change when a value is out of range."""
+        positive = lambda value: math.isfinite(value) and value > 0  # noqa: E731 - NaN fails every comparison
+        widths = lambda sizes: len(sizes) >= 1 and all(1 <= w <= MAX_WIDTH for w in sizes)  # noqa: E731
         checks = [
+            (0 <= self.seed <= MAX_SEED, f"--seed must be an integer from 0 to {MAX_SEED}"),
+            (
+                re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", self.device) is not None,
+                f"--device must be auto, cpu, cuda, cuda:N or mps, got {self.device[:64]!r}",
+            ),
             (self.steps >= 1, "--steps must be at least 1"),
             (self.flow_steps >= 1, "--flow-steps (K) must be at least 1"),
             (self.tail_steps >= 0, "--tail-steps (L) must be 0 or more"),
@@ -94,19 +126,25 @@ class TrainConfig:
                 "--prefix-network separate needs a stochastic tail (--tail-steps 1 or more): with L = 0 the "
                 "RL loss would train no network",
             ),
-            (len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1, "--hidden-sizes must be positive widths"),
+            (widths(self.hidden_sizes), f"--hidden-sizes must be positive widths, at most {MAX_WIDTH}"),
             (
-                self.critic_hidden_sizes is None
-                or (len(self.critic_hidden_sizes) >= 1 and min(self.critic_hidden_sizes) >= 1),
-                "--critic-hidden-sizes must be positive widths",
+                self.critic_hidden_sizes is None or widths(self.critic_hidden_sizes),
+                f"--critic-hidden-sizes must be positive widths, at most {MAX_WIDTH}",
             ),
             (self.batch_size >= 1, "--batch-size must be at least 1"),
             (self.buffer_size >= 1, "--buffer-size must be at least 1"),
             (0.0 <= self.gamma <= 1.0, "--gamma must lie in [0, 1]"),
             (0.0 < self.tau <= 1.0, "--tau must lie in (0, 1]"),
-            (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0, "learning rates must be positive"),
-            (self.fm_weight >= 0, "--fm-weight must be 0 or more"),
-            (self.init_alpha > 0, "--init-alpha must be positive"),
+            (
+                all(positive(lr) for lr in (self.actor_lr, self.critic_lr, self.alpha_lr)),
+                "learning rates (--actor-lr, --critic-lr, --alpha-lr) must be positive finite numbers",
+            ),
+            (math.isfinite(self.fm_weight) and self.fm_weight >= 0, "--fm-weight must be a finite number, 0 or more"),
+            (positive(self.init_alpha), "--init-alpha must be a positive finite number"),
+            (
+                self.target_entropy is None or math.isfinite(self.target_entropy),
+                "--target-entropy must be a finite number",
+            ),
             (self.learning_starts >= 0, "--learning-starts must be 0 or more"),
             (self.updates_per_step >= 1, "--updates-per-step must be at least 1"),
             (self.eval_every >= 1, "--eval-every must be at least 1"),
@@ -131,16 +169,49 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
-        """Inverse of ``to_dict``; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
+        """Inverse of ``to_dict``; unknown keys, and values of the wrong JSON type (a
+        string for a number, a number for a list), are a ``ValueError`` naming the key."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a config is a mapping of fields, got {type(data).__name__}")
+        hints = typing.get_type_hints(cls)
+        unknown = set(data) - set(hints)
         if unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
         data = dict(data)
+        for key, value in data.items():
+            if not _json_type_fits(value, hints[key]):
+                raise ValueError(f"config key {key!r} must be {_type_name(hints[key])}, got {value!r:.60}")
         for key in ("hidden_sizes", "critic_hidden_sizes"):
             if data.get(key) is not None:
                 data[key] = tuple(data[key])
         return cls(**data)
+
+
+def _json_type_fits(value, hint) -> bool:
+    """Whether a JSON/TOML value can be a field of type ``hint`` (int, float, str, bool,
+    ``tuple[int, ...]``, or one of those ``| None``); a bool is not a number here."""
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    for option in options:
+        if option is type(None) and value is None:
+            return True
+        if option is bool and isinstance(value, bool):
+            return True
+        if isinstance(value, bool):
+            continue
+        if option is int and isinstance(value, int) or option is float and isinstance(value, int | float):
+            return True
+        if option is str and isinstance(value, str):
+            return True
+        if typing.get_origin(option) is tuple and isinstance(value, list | tuple):
+            return all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    return False
+
+
+def _type_name(hint) -> str:
+    """How an error names a field's type."""
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", type(None): "null"}
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    return " or ".join(names.get(o, "a list of integers") for o in options)
 
 
 # The TrainConfig fields the SAC baseline (training.baselines) takes as flags, each

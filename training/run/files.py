@@ -36,3 +36,27 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 def atomic_write_text(path: Path, text: str) -> None:
     """``atomic_write_bytes`` of UTF-8 text."""
     atomic_write_bytes(path, text.encode())
+
+
+def check_run_folder(out: Path) -> None:
+    """Raise ``UsageError`` in one line if ``out`` cannot be a run folder: a file, or a
+    model folder given as the run."""
+    from envs import UsageError
+    from model_format import CARD_FILE
+
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a run folder")
+    if (out / CARD_FILE).is_file():
+        raise UsageError(f"--out {out} is a model folder (it holds {CARD_FILE}), not a run folder")
+
+
+def make_run_folder(out: Path) -> None:
+    """Create the run folder ``out`` (parents too) after ``check_run_folder``, or raise
+    ``UsageError`` in one line where no folder can be made."""
+    from envs import UsageError
+
+    check_run_folder(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create the run folder {out}: {exc.strerror or exc}") from None
