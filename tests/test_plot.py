@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
+import subprocess
 
 import numpy as np
+import pytest
 
-from tests.conftest import run_module
+from tests.conftest import PYTHON, REPO, call_main, run_module
 from training.run.metrics import read_metrics
 
 
@@ -89,3 +93,45 @@ def test_plot_evaluations_lists_every_evaluation_of_each_seed(tiny_run, tmp_path
         assert cells[3:] == ([standard, f"{one_step} (25%)"] if row is rows[0] else ["-", "-"]), line
     single = run_module("training.plot", str(tiny_run), "--evaluations", check=True).stdout.splitlines()
     assert single[0] == "| env steps | standard | one-step |" and len(single) == 2 + len(rows)
+
+
+def test_a_damaged_metrics_file_is_named_with_its_line(tiny_run, tmp_path):
+    from training.plot import main
+    from training.run.metrics import MetricsError
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    text = (run / "metrics.csv").read_text()
+    header, first, second = text.splitlines()[:3]
+    for damaged, words in [
+        (f"{header}\n{first}\n{second[: len(second) // 2]}\n", "line 3: not the"),  # a cut last row
+        (f"{header}\nabc{first[first.index(',') :]}\n", "line 2: step 'abc' is not a whole number"),
+        ("\x8a\x00\xff binary", "is not a text CSV file"),
+    ]:
+        (run / "metrics.csv").write_bytes(damaged.encode("latin-1") if "binary" in damaged else damaged.encode())
+        with pytest.raises(MetricsError, match=re.escape(words)):
+            read_metrics(run)
+        code, err = call_main(main, str(run), "--table")
+        assert code == 2 and str(run / "metrics.csv") in err and words in err, err
+    (run / "metrics.csv").write_text(header + "\n")
+    code, err = call_main(main, str(run), "--table")
+    assert code == 2 and "has no evaluations yet" in err, err
+
+
+def test_a_figure_is_written_whole_or_the_old_one_is_kept(tiny_run, tmp_path):
+    import resource
+
+    out = tmp_path / "fig.png"
+    out.write_bytes(b"the old figure")
+
+    def small_files() -> None:  # a full disk, in effect: writes past 20 KB fail with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    proc = subprocess.run(
+        [PYTHON, "-m", "training.plot", str(tiny_run), "--out", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=120, preexec_fn=small_files,
+    )  # fmt: skip
+    assert proc.returncode == 2 and f"cannot write {out}" in proc.stderr, proc.stderr
+    assert out.read_bytes() == b"the old figure" and sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]
+    wrote = run_module("training.plot", str(tiny_run), "--out", str(tmp_path / "curves"), check=True)
+    assert wrote.stdout.strip() == f"wrote {tmp_path / 'curves.png'}" and (tmp_path / "curves.png").exists()

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from tools.prefix_decision import ONE_STEP_SHARE, final_returns, sac_check, sac_returns
-from training.run.config import CONFIG_FILE
+from training.run.config import CONFIG_FILE, read_config_json
 from training.run.metrics import METRICS_FILE, read_metrics
 
 ACCOUNTINGS = ("surrogate", "tail")
@@ -86,7 +86,7 @@ def collect(
             raise ValueError(f"{folder} is not a run folder (no {CONFIG_FILE})")
         if not (folder / METRICS_FILE).exists():
             continue  # a trial started before its first evaluation: its result is missing
-        config = json.loads((folder / CONFIG_FILE).read_text())
+        config = read_config_json(folder)
         env, seed = config["env"], int(config["seed"])
         if env not in tasks and env != MULTIGOAL:
             raise ValueError(f"{folder} is a run of {env}, not of a task that decides ({', '.join(tasks)}; --tasks)")

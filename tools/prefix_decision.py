@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.run.config import CONFIG_FILE
+from training.run.config import CONFIG_FILE, read_config_json
 from training.run.metrics import METRICS_FILE, read_metrics
 
 VARIANTS = ("shared", "separate")
@@ -57,7 +57,7 @@ def collect(runs: list[Path], seeds: list[int], step: int) -> tuple[dict, list[s
         config_path = folder / CONFIG_FILE
         if not config_path.exists() or not (folder / METRICS_FILE).exists():
             raise ValueError(f"{folder} is not a run folder (no {CONFIG_FILE} or {METRICS_FILE})")
-        config = json.loads(config_path.read_text())
+        config = read_config_json(folder)
         env, seed = config["env"], int(config["seed"])
         if env == "MultiGoal-v0" or seed not in seeds:
             continue

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from model_format import ModelFolderError, read_card
-from training.run.config import CONFIG_FILE
+from training.run.config import read_config_json
 from training.run.eval_protocols import PROTOCOLS
+from training.run.files import atomic_open
 from training.run.metrics import METRICS_FILE, read_metrics
 
 
@@ -39,10 +40,9 @@ def _label(run: Path) -> str:
     if trial_path.exists():
         trial = json.loads(trial_path.read_text())
         return f"{trial['task']} {trial['variant']}"
-    config_path = run / CONFIG_FILE
-    if not config_path.exists():
+    config = read_config_json(run)
+    if not config:
         return run.name
-    config = json.loads(config_path.read_text())
     if "algorithm" in config:  # a baseline run
         return f"{config['env']} SAC"
     extras = []
@@ -79,8 +79,7 @@ def runs_by_task(runs: list[Path]) -> dict[str, list[Path]]:
     groups: dict[str, list[Path]] = defaultdict(list)
     for run in runs:
         folder = run.parent if run.name == METRICS_FILE else run
-        config = folder / CONFIG_FILE
-        task = json.loads(config.read_text()).get("env", "") if config.exists() else ""
+        task = read_config_json(folder).get("env", "")
         groups[task].append(run)
     return dict(groups)
 
@@ -90,9 +89,7 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
     groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
     for run in expand_sweeps(runs):
         folder = run.parent if run.name == METRICS_FILE else run
-        rows = read_metrics(folder)
-        if not rows:
-            raise ValueError(f"{folder} has no {METRICS_FILE}")
+        rows = evaluated_rows(folder)
         curve = {"step": np.array([int(r["step"]) for r in rows]), "baseline": "eval/return_mean" in rows[0]}
         for protocol in PROTOCOLS:
             # A baseline run (training.baselines) has one protocol: drawn in both panels.
@@ -107,8 +104,18 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
     return groups
 
 
-def plot(runs: list[Path], out: Path, title: str | None = None) -> None:
-    """Draw one panel per protocol and save to ``out``."""
+def evaluated_rows(folder: Path) -> list[dict[str, str]]:
+    """The metrics rows of a run folder; none is an error naming what is missing."""
+    rows = read_metrics(folder)
+    if not rows:
+        missing = "evaluations yet" if (folder / METRICS_FILE).exists() else METRICS_FILE
+        raise ValueError(f"{folder} has no {missing}")
+    return rows
+
+
+def plot(runs: list[Path], out: Path, title: str | None = None) -> Path:
+    """Draw one panel per protocol and save to ``out`` (``.png`` added where it has no
+    extension), written whole or not at all; returns the path written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -131,9 +138,20 @@ def plot(runs: list[Path], out: Path, title: str | None = None) -> None:
     axes[0].set_ylabel("evaluation return")
     axes[-1].legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    out = out if out.suffix else out.with_suffix(".png")
+    fmt = out.suffix[1:].lower()
+    if fmt not in fig.canvas.get_supported_filetypes():
+        plt.close(fig)
+        raise ValueError(f"--out {out}: matplotlib cannot write .{fmt} files (use .png, .svg or .pdf)")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_open(out) as handle:  # a full disk or a kill leaves the old figure whole
+            fig.savefig(handle, dpi=120, format=fmt)
+    except OSError as exc:
+        raise ValueError(f"cannot write {out}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+    return out
 
 
 def summary_table(runs: list[Path]) -> str:
@@ -176,11 +194,8 @@ def evaluations_table(runs: list[Path]) -> str:
     logs = []
     for run in expand_sweeps(runs):
         folder = run.parent if run.name == METRICS_FILE else run
-        rows = read_metrics(folder)
-        if not rows:
-            raise ValueError(f"{folder} has no {METRICS_FILE}")
-        config = folder / CONFIG_FILE
-        seed = json.loads(config.read_text()).get("seed", "-") if config.exists() else "-"
+        rows = evaluated_rows(folder)
+        seed = read_config_json(folder).get("seed", "-")
         logs.append((_label(folder), seed, {int(r["step"]): r for r in rows}))
     one_label = len({label for label, _, _ in logs}) == 1
     columns = []
@@ -217,11 +232,8 @@ def diagnostics_table(runs: list[Path], every: int = 0) -> str:
     ]
     for run in expand_sweeps(runs):
         folder = run.parent if run.name == METRICS_FILE else run
-        config = folder / CONFIG_FILE
-        seed = json.loads(config.read_text()).get("seed", "-") if config.exists() else "-"
-        rows = read_metrics(folder)
-        if not rows:
-            raise ValueError(f"{folder} has no {METRICS_FILE}")
+        seed = read_config_json(folder).get("seed", "-")
+        rows = evaluated_rows(folder)
         for row in rows:
             step = int(row["step"])
             if every and step % every:
@@ -310,12 +322,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             by_task = runs_by_task(expand_sweeps(args.runs))
             if len(by_task) == 1:
-                plot(args.runs, args.out, args.title)
-                print(f"wrote {args.out}")
+                print(f"wrote {plot(args.runs, args.out, args.title)}")
             for task, runs in by_task.items() if len(by_task) > 1 else ():  # curves per task
                 out = args.out.with_name(f"{args.out.stem}-{task}{args.out.suffix}")
-                plot(runs, out, f"{args.title}: {task}" if args.title else task)
-                print(f"wrote {out}")
+                print(f"wrote {plot(runs, out, f'{args.title}: {task}' if args.title else task)}")
     except (ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

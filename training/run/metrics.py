@@ -49,13 +49,41 @@ LEGACY_METRICS = {
 }
 
 
+class MetricsError(ValueError):
+    """A ``metrics.csv`` that cannot be read back; the message names the file and line."""
+
+
 def read_metrics(run_dir: Path) -> list[dict[str, str]]:
-    """Rows of ``metrics.csv`` under namespaced names (empty if there is none)."""
+    """Rows of ``metrics.csv`` under namespaced names (empty if there is none).
+
+    The file is rewritten whole at every evaluation, so a row with missing or extra
+    fields, a step that is not an integer, or bytes that are not text mean damage: raised
+    as ``MetricsError`` naming the file and line, never handed on as ``None`` values.
+    """
     path = run_dir / METRICS_FILE
     if not path.exists():
         return []
-    with open(path, newline="") as handle:
-        return [{LEGACY_METRICS.get(k, k): v for k, v in row.items()} for row in csv.DictReader(handle)]
+    rows = []
+    try:
+        with open(path, newline="") as handle:
+            reader = csv.DictReader(handle)
+            for row in reader:
+                if None in row or None in row.values():
+                    raise MetricsError(
+                        f"{path} line {reader.line_num}: not the {len(reader.fieldnames or ())} fields of its header "
+                        "(a cut or damaged row)"
+                    )
+                step = row.get("step")
+                if step is None or not step.isdigit():
+                    raise MetricsError(f"{path} line {reader.line_num}: step {step!r:.40} is not a whole number")
+                rows.append({LEGACY_METRICS.get(k, k): v for k, v in row.items()})
+    except UnicodeDecodeError:
+        raise MetricsError(f"{path} is not a text CSV file") from None
+    except csv.Error as exc:
+        raise MetricsError(f"{path} is not a CSV file ({exc})") from None
+    except OSError as exc:
+        raise MetricsError(f"cannot read {path}: {exc.strerror or exc}") from None
+    return rows
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:
