@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from tests.conftest import PYTHON, REPO, run_module
+from tests.conftest import PYTHON, REPO, call_main, run_module
 from training.run.metrics import read_metrics
 
 pytest.importorskip("ray")
@@ -234,16 +234,38 @@ def test_a_sac_trial_gets_every_field_the_baseline_takes(tmp_path):
         (lambda s: s.replace('prefix_network = "separate"', 'prefix_network = "separate"\ntail_steps = 0'), "tail"),
         (lambda s: s + "\n[variants.x]\nmethod = 'ppo'\n", "method must be"),
         (lambda s: "not toml [", "not valid TOML"),
+        (lambda s: s.replace('tasks = ["MultiGoal-v0"]', "tasks = [1]"), "'tasks' must be env ids"),
+        (lambda s: s.replace("seeds = [0, 1]", "seeds = [true]"), "seeds must be integers >= 0"),
+        (lambda s: s.replace('name = "tiny"', "name = 5"), "'name' must be a string"),
+        (lambda s: s + "\n[variants]\nother = 1\n", "each variant must be a table"),
+        (lambda s: s.replace("steps = 600", 'steps = "600"'), "config key 'steps' must be an integer"),
+        (lambda s: s + '\n[variants.y]\ntasks = "MultiGoal-v0"\n', "tasks must be a list of env ids"),
     ],
 )
 def test_a_bad_sweep_file_is_refused_before_anything_starts(tmp_path, edit, words):
+    from training.sweep import main
+
     sweep, storage = tmp_path / "bad.toml", tmp_path / "storage"
     sweep.write_text(edit(TINY_SWEEP))
-    proc = run_module("training.sweep", str(sweep), "--storage", str(storage))
-    assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1 and not storage.exists()
-    bad_set = run_module("training.sweep", str(tmp_path / "bad.toml"), "--set", "stepz=3")
-    assert bad_set.returncode == 2
+    code, err = call_main(main, str(sweep), "--storage", str(storage))
+    assert code == 2 and words in err, err
+    assert len(err.strip().splitlines()) == 1 and not storage.exists()
+    assert call_main(main, str(tmp_path / "bad.toml"), "--set", "stepz=3")[0] == 2
+
+
+def test_a_sweep_path_or_storage_of_the_wrong_kind_is_refused(tmp_path):
+    from training.sweep import main
+
+    sweep, afile = tmp_path / "tiny.toml", tmp_path / "afile"
+    sweep.write_text(TINY_SWEEP)
+    afile.write_text("x")
+    for args, words in [
+        ([str(tmp_path)], "cannot read the sweep file"),
+        ([str(sweep), "--storage", str(afile), "--dry-run"], "is a file, not a folder of trials"),
+        ([str(sweep), "--set", "hidden_sizes=[16,", "--dry-run"], "config key 'hidden_sizes' must be a list"),
+    ]:
+        code, err = call_main(main, *args)
+        assert code == 2 and words in err, (args, err)
 
 
 def test_a_failed_write_leaves_the_old_file_whole(tmp_path, monkeypatch):

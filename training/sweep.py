@@ -124,8 +124,10 @@ def load_sweep(path: Path, overrides: dict) -> Sweep:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise UsageError(f"no sweep file {path}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UsageError(f"{path} is not valid TOML ({exc})") from None
+    except OSError as exc:  # a folder, no permission
+        raise UsageError(f"cannot read the sweep file {path}: {exc.strerror or exc}") from None
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown_top = set(data) - {"name", "tasks", "seeds", "config", "variants"}
     if unknown_top:
@@ -133,17 +135,27 @@ def load_sweep(path: Path, overrides: dict) -> Sweep:
             f"{path}: unknown key {sorted(unknown_top)[0]!r} (expected name, tasks, seeds, config, variants)"
         )
     tasks, seeds = data.get("tasks", []), data.get("seeds", [])
-    variants = data.get("variants", {"default": {}})
+    variants, shared = data.get("variants", {"default": {}}), data.get("config", {})
     check_flags(
         [
+            (isinstance(data.get("name", ""), str), f"{path}: 'name' must be a string"),
             (isinstance(tasks, list) and len(tasks) > 0, f"{path}: the grid is empty: 'tasks' names no task"),
+            (all(isinstance(t, str) for t in tasks), f"{path}: 'tasks' must be env ids (strings)"),
             (isinstance(seeds, list) and len(seeds) > 0, f"{path}: the grid is empty: 'seeds' names no seed"),
-            (all(isinstance(s, int) and s >= 0 for s in seeds), f"{path}: seeds must be integers >= 0"),
+            (
+                all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds),
+                f"{path}: seeds must be integers >= 0",
+            ),
+            (isinstance(shared, dict), f"{path}: 'config' must be a table ([config])"),
             (isinstance(variants, dict) and len(variants) > 0, f"{path}: the grid is empty: no variant"),
+            (
+                all(isinstance(v, dict) for v in variants.values()),
+                f"{path}: each variant must be a table ([variants.NAME])",
+            ),
         ],
         UsageError,
     )
-    for where, fields in [("config", data.get("config", {})), *((f"variants.{k}", v) for k, v in variants.items())]:
+    for where, fields in [("config", shared), *((f"variants.{k}", v) for k, v in variants.items())]:
         bad = set(fields) - known - ({"method", "tasks"} if where.startswith("variants.") else set())
         if bad:
             raise UsageError(f"{path}: [{where}] has unknown field {sorted(bad)[0]!r} (TrainConfig fields, see --help)")
@@ -158,13 +170,13 @@ def load_sweep(path: Path, overrides: dict) -> Sweep:
         if method not in ("trfp", "sac"):
             raise UsageError(f"{path}: [variants.{variant}] method must be 'trfp' or 'sac', got {method!r}")
         only = fields.pop("tasks", tasks)
+        if not isinstance(only, list) or not all(isinstance(t, str) for t in only):
+            raise UsageError(f"{path}: [variants.{variant}] tasks must be a list of env ids, got {only!r:.60}")
         if set(only) - set(tasks):
             raise UsageError(f"{path}: [variants.{variant}] tasks {sorted(set(only) - set(tasks))} are not in 'tasks'")
         for task in only:
             for seed in seeds:
-                values = (
-                    TrainConfig().to_dict() | data.get("config", {}) | fields | overrides | {"env": task, "seed": seed}
-                )
+                values = TrainConfig().to_dict() | shared | fields | overrides | {"env": task, "seed": seed}
                 try:
                     config = TrainConfig.from_dict(values)
                     config.validate()
@@ -191,7 +203,7 @@ def trial_status(folder: Path) -> str:
     """``finished``, ``failed``, ``running`` (or interrupted), or ``pending``."""
     try:
         return json.loads((folder / TRIAL_FILE).read_text())["status"]
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):  # no record yet, or one cut short
         return "pending"
 
 
@@ -447,6 +459,8 @@ def main(argv: list[str] | None = None) -> int:
             if variant not in names:
                 raise UsageError(f"--variant {variant!r}: {args.sweep} has the variants {', '.join(names)}")
         storage = args.storage or Path("runs") / "sweeps" / sweep.name
+        if storage.exists() and not storage.is_dir():
+            raise UsageError(f"--storage {storage} is a file, not a folder of trials")
         for trial in sweep.trials:
             trial.folder = str((storage / trial.name).resolve())
         if args.dry_run:
