@@ -12,6 +12,7 @@ score the candidates with ``critic.onnx``.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from model_format import (
     POLICY_FILE,
     PREFIX_ACTOR_FILE,
     ModelCard,
+    ModelFolderError,
     Step,
     actor_evaluations,
     read_verified,
@@ -177,7 +179,26 @@ class Sessions:
         intra-op threads."""
         options, providers = session_options(threads), ["CPUExecutionProvider"]
         files = (ACTOR_FILE, CRITIC_FILE, POLICY_FILE, PREFIX_ACTOR_FILE) if separate_prefix else ONNX_FILES
-        return cls(*(ort.InferenceSession(graphs[f], options, providers=providers) for f in files))
+        sessions = []
+        for name in files:
+            try:
+                sessions.append(ort.InferenceSession(graphs[name], options, providers=providers))
+            except Exception as exc:  # ONNX Runtime's own kinds: InvalidProtobuf, Fail, ...
+                raise ModelFolderError(f"{name}: ONNX Runtime cannot load it ({type(exc).__name__})") from None
+        return cls(*sessions)
+
+    def check_shapes(self, card: ModelCard) -> None:
+        """Raise ``ModelFolderError`` where a graph's input widths disagree with the card's
+        ``obs_dim`` / ``act_dim`` (a card edited by hand, or another model's graph)."""
+        widths = {"obs": card.obs_dim, "u": card.act_dim, "action": card.act_dim, "noise": card.act_dim}
+        for field in dataclasses.fields(self):
+            session = getattr(self, field.name)
+            for tensor in session.get_inputs() if session is not None else ():
+                want, got = widths.get(tensor.name), tensor.shape[-1] if tensor.shape else None
+                if want is not None and isinstance(got, int) and got != want:
+                    raise ModelFolderError(
+                        f"the {field.name} graph takes {tensor.name} of width {got}; the card says {want}"
+                    )
 
 
 class OnnxPolicy:
@@ -196,6 +217,7 @@ class OnnxPolicy:
         self.card: ModelCard = verified.card
         separate = self.card.sampler.prefix_network == "separate"
         self.narrow = Sessions.load(verified.graphs, threads, separate)
+        self.narrow.check_shapes(self.card)
         wide = wide_threads and wide_threads > threads
         self.wide = Sessions.load(verified.graphs, wide_threads, separate) if wide else self.narrow
         self.actor, self.critic, self.policy = self.narrow.actor, self.narrow.critic, self.narrow.policy

@@ -6,7 +6,8 @@ import json
 import shutil
 
 from model_format import load_card, read_card
-from tests.conftest import run_module
+from tests.conftest import call_main, run_module
+from training.evaluate import main as evaluate_main
 from training.run.eval_protocols import EVAL_SEED_OFFSET
 
 
@@ -21,13 +22,33 @@ def test_offline_evaluation_grid(tiny_model):
     bad = run_module("training.evaluate", str(tiny_model.parent / "missing"))
     assert bad.returncode == 2 and "missing: no model.json" in bad.stderr and "Traceback" not in bad.stderr
     for args, message in [
-        (["--steps", "1", "0"], "--steps must be at least 1"),
-        (["--candidates", "0"], "--candidates must be at least 1"),
+        (["--steps", "1", "0"], "--steps must be from 1 to 1000"),
+        (["--steps", "100000000"], "--steps must be from 1 to 1000"),  # hours of one episode
+        (["--candidates", "0"], "--candidates must be from 1 to 1024"),
+        (["--candidates", "1000000000000"], "--candidates must be from 1 to 1024"),  # terabytes of noise
         (["--episodes", "0"], "--episodes must be at least 1"),
         (["--seed", "-1"], "--seed must be 0 or more"),
     ]:
-        bad = run_module("training.evaluate", str(tiny_model), *args)
-        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+        code, err = call_main(evaluate_main, str(tiny_model), *args)
+        assert code == 2 and message in err, err
+
+
+def test_a_card_that_disagrees_with_its_graphs_is_refused_in_one_line(tiny_model, tmp_path):
+    import hashlib
+
+    model = tmp_path / "MultiGoal-v0"
+    shutil.copytree(tiny_model, model)
+    card = json.loads((model / "model.json").read_text())
+    (model / "model.json").write_text(json.dumps(card | {"obs_dim": 5}))  # edited by hand
+    code, err = call_main(evaluate_main, str(model), "--episodes", "1")
+    assert code == 2 and "the actor graph takes obs of width 2; the card says 5" in err, err
+    (model / "model.json").write_text(json.dumps(card))
+    garbage = b"not an ONNX graph"  # whose sha256 the card records: only ONNX Runtime can tell
+    (model / "critic.onnx").write_bytes(garbage)
+    card["files"]["critic.onnx"] = hashlib.sha256(garbage).hexdigest()
+    (model / "model.json").write_text(json.dumps(card))
+    code, err = call_main(evaluate_main, str(model), "--episodes", "1")
+    assert code == 2 and "critic.onnx: ONNX Runtime cannot load it" in err, err
 
 
 def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(tiny_model, tmp_path):

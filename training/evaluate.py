@@ -30,6 +30,9 @@ from training.run.config import check_flags
 from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 from training.run.files import atomic_write_text
 
+# Bounds on a grid cell: far past any protocol, short of a typo's hours or terabytes.
+MAX_STEPS, MAX_CANDIDATES = 1000, 1024
+
 
 def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:
     """One row per (K, N), each over the same ``episodes`` seeds: its NFE per action and
@@ -98,8 +101,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record", action="store_true", help="write both protocols' results into the folder's model.json")
     args = p.parse_args(argv)
     checks = [
-        (min(args.steps) >= 1, "--steps must be at least 1"),
-        (min(args.candidates) >= 1, "--candidates must be at least 1"),
+        (1 <= min(args.steps) <= max(args.steps) <= MAX_STEPS, f"--steps must be from 1 to {MAX_STEPS}"),
+        (
+            1 <= min(args.candidates) <= max(args.candidates) <= MAX_CANDIDATES,
+            f"--candidates must be from 1 to {MAX_CANDIDATES}",
+        ),
         (args.episodes >= 1, "--episodes must be at least 1"),
         (args.seed >= 0, "--seed must be 0 or more"),
     ]
