@@ -159,6 +159,10 @@ def test_a_damaged_config_is_refused_on_resume_naming_the_file(tiny_run, tmp_pat
         (run / "config.json").write_text(text)
         code, err = call_main(main, *TINY, "--out", str(run), "--resume")
         assert code == 2 and message in err, err
+    shutil.copy2(tiny_run / "config.json", run / "config.json")
+    (run / "metrics.csv").write_text("step,eval/return_mean\nabc,1\n")
+    code, err = call_main(main, *TINY, "--out", str(run), "--resume")
+    assert code == 2 and "metrics.csv line 2: step 'abc' is not a whole number" in err, err
 
 
 def test_resume_with_another_config_is_refused_and_changes_nothing(tiny_run):

@@ -76,7 +76,7 @@ from training.run.checkpoint import (
 from training.run.config import CONFIG_FILE, SAC_FLAGS, TrainConfig, check_flags, fixed_field_changes
 from training.run.eval_protocols import EVAL_SEED_OFFSET
 from training.run.files import atomic_open, atomic_write_text, check_run_folder, make_run_folder
-from training.run.metrics import METRICS_FILE, MetricsCSV, read_metrics, truncate_metrics
+from training.run.metrics import METRICS_FILE, MetricsCSV, MetricsError, read_metrics, truncate_metrics
 from training.run.replay import replay
 from training.run.stop import StopRequest
 
@@ -300,7 +300,10 @@ class SACRun:
         finished run; a run with no checkpoint yet starts over."""
         out, config = self.out, self.config
         _check_resumable(out, self.record)
-        rows = read_metrics(out)
+        try:
+            rows = read_metrics(out)
+        except MetricsError as exc:
+            raise UsageError(str(exc)) from None
         if (out / MODEL_FILE).exists() and rows and int(rows[-1]["step"]) == config.steps:
             self.finished_row = {k: float(v) for k, v in rows[-1].items()}
             return

@@ -53,7 +53,7 @@ from training.run.checkpoint import (
 from training.run.config import TrainConfig, add_config_arguments, config_differences, config_from_args
 from training.run.eval_protocols import EVAL_SEED_OFFSET, PROTOCOLS, protocol_steps
 from training.run.files import check_run_folder, make_run_folder
-from training.run.metrics import MetricsCSV, truncate_metrics
+from training.run.metrics import MetricsCSV, MetricsError, read_metrics, truncate_metrics
 from training.run.replay import replay
 from training.run.stop import StopRequest
 
@@ -102,6 +102,10 @@ def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> bool:
     diffs = config_differences(saved, config)
     if diffs:
         raise UsageError(f"{out} was run with another config; change back " + ", ".join(diffs))
+    try:
+        read_metrics(out)  # the log the run appends to must read back
+    except MetricsError as exc:
+        raise UsageError(str(exc)) from None
     return True
 
 
