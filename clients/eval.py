@@ -76,7 +76,10 @@ def make_eval_env(env_id: str, num_envs: int, record_video: Path | None):
             f"cannot render frames here ({type(exc).__name__}: {exc}); try MUJOCO_GL=egl or osmesa, "
             "or drop --record-video"
         ) from None
-    return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
+    try:
+        return gym.wrappers.RecordVideo(env, str(record_video), episode_trigger=lambda _: True, disable_logger=True)
+    except OSError as exc:  # a folder that cannot be made there
+        raise UsageError(f"--record-video {record_video}: {exc.strerror or exc}") from None
 
 
 def evaluate_served_policy(args: argparse.Namespace) -> dict:
@@ -233,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.record_video is not None:
             if args.num_envs > 1:
                 raise UsageError("--record-video works with --num-envs 1")
+            if args.record_video.exists() and not args.record_video.is_dir():
+                raise UsageError(f"--record-video {args.record_video} is a file; name a folder for the videos")
             os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
         summary = evaluate_served_policy(args)
     except (UsageError, RemotePolicyError) as exc:

@@ -267,6 +267,10 @@ def test_record_video_of_an_env_that_cannot_render_is_refused(server, tmp_path):
     videos = tmp_path / "videos"
     proc = eval_cli("--env", "MultiGoal-v0", "--url", server, "--episodes", "1", "--record-video", str(videos))
     assert proc.returncode == 2 and "cannot render frames" in proc.stderr and "Traceback" not in proc.stderr
+    (tmp_path / "afile").write_text("keep me")
+    proc = eval_cli("--env", "InvertedPendulum-v5", "--url", server, "--record-video", str(tmp_path / "afile"))
+    assert proc.returncode == 2 and "is a file; name a folder for the videos" in proc.stderr, proc.stderr
+    assert (tmp_path / "afile").read_text() == "keep me"
 
 
 @pytest.mark.skipif(not (SHIPPED / "InvertedPendulum-v5").is_dir(), reason="no shipped InvertedPendulum-v5")

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from model_format import read_card, transport_plan
-from tests.conftest import REPO, SERVED_MODEL, run_module
+from tests.conftest import REPO, SERVED_MODEL, call_main, run_module
+from tools.episode_gif import main as episode_gif_main
 from training.run.checkpoint import load_checkpoint
 
 MODEL = "MultiGoal-v0"
@@ -331,11 +332,15 @@ def test_episode_gif_writes_the_first_seconds_scaled_and_refuses_bad_input(tmp_p
         ([str(tmp_path / "notes.mp4"), "--out", str(tmp_path / "x.gif")], "not a readable video"),
         ([str(tmp_path / "none.mp4"), "--out", str(tmp_path / "x.gif")], "no such video file"),
         ([str(video), "--out", str(tmp_path / "no" / "x.gif")], "does not exist"),
-        ([str(video), "--out", str(tmp_path / "x.gif"), "--fps", "0"], "--fps at least 1"),
+        ([str(video), "--out", str(tmp_path / "x.gif"), "--fps", "0"], "--fps from 1 to 60"),
+        ([str(video), "--out", str(tmp_path / "x.gif"), "--fps", "100000"], "--fps from 1 to 60"),
+        ([str(video), "--out", str(tmp_path / "x.gif"), "--seconds", "nan"], "--seconds must be in (0, 600]"),
+        ([str(video), "--out", str(tmp_path / "x.gif"), "--width", "10000000000"], "--width from 16 to 4096"),
+        ([str(video), "--out", str(tmp_path)], "is a folder; name the GIF file"),
     ):
-        proc = run_module("tools.episode_gif", *args)
-        assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
-        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        code, err = call_main(episode_gif_main, *args)
+        assert code == 2 and words in err, (args, err)
+        assert len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "x.gif").exists() and gif.stat().st_size > 0
 
 

@@ -18,6 +18,9 @@ from pathlib import Path
 from envs import UsageError
 from training.run.files import atomic_write_bytes
 
+# Bounds of a GIF for a page: an episode is 8-20 s, a page wants a few hundred pixels.
+MAX_SECONDS, MAX_FPS, MAX_WIDTH = 600.0, 60, 4096
+
 
 def episode_gif(video: Path, seconds: float, fps: int, width: int) -> tuple[bytes, int]:
     """The GIF's bytes and its number of frames: the video's first ``seconds`` at ``fps``,
@@ -56,15 +59,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=240, help="width in pixels (the height follows)")
     args = p.parse_args(argv)
     try:
-        if args.seconds <= 0 or args.fps < 1 or args.width < 16:
-            raise UsageError("--seconds must be positive, --fps at least 1 and --width at least 16")
+        if not (0 < args.seconds <= MAX_SECONDS and 1 <= args.fps <= MAX_FPS and 16 <= args.width <= MAX_WIDTH):
+            bounds = f"--seconds must be in (0, {MAX_SECONDS:g}], --fps from 1 to {MAX_FPS}"
+            raise UsageError(f"{bounds} and --width from 16 to {MAX_WIDTH}")
         if not args.out.parent.is_dir():
             raise UsageError(f"--out {args.out}: the folder {args.out.parent} does not exist")
+        if args.out.is_dir():
+            raise UsageError(f"--out {args.out} is a folder; name the GIF file")
         data, frames = episode_gif(args.video, args.seconds, args.fps, args.width)
+        try:
+            atomic_write_bytes(args.out, data)
+        except OSError as exc:
+            raise UsageError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    atomic_write_bytes(args.out, data)
     print(f"wrote {args.out}: {frames} frames at {args.fps} fps, {len(data) / 1e6:.2f} MB")
     return 0
 

@@ -780,12 +780,23 @@ def main(argv: list[str] | None = None) -> int:
         asyncio.run(_grpc_echo(args.grpc_echo, args.echo_act_dim, str(args.model_dir)))
         return 0
 
-    from model_format import read_card
+    from model_format import ModelFolderError, read_card
 
     if args.pin:
         print(pin_servers(), file=sys.stderr)
 
-    cards = {d.name: read_card(d) for d in sorted(args.model_dir.iterdir()) if (d / "model.json").exists()}
+    if not args.model_dir.is_dir():
+        print(f"error: --model-dir {args.model_dir} is not a folder of model folders", file=sys.stderr)
+        return 2
+    try:
+        cards = {d.name: read_card(d) for d in sorted(args.model_dir.iterdir()) if (d / "model.json").exists()}
+    except ModelFolderError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not cards or (args.model is not None and args.model not in cards):
+        found = f"no model {args.model!r}; it has {', '.join(cards)}" if cards else "no folder holding a model.json"
+        print(f"error: --model-dir {args.model_dir} has {found}", file=sys.stderr)
+        return 2
     model = args.model or ("Walker2d-v5" if "Walker2d-v5" in cards else max(cards, key=lambda n: cards[n].obs_dim))
     card = cards[model]
     rng = np.random.default_rng(0)
