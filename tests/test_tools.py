@@ -286,7 +286,7 @@ def test_log_density_spread_repeats_the_logged_draw(tiny_run):
     assert lowest <= quantile <= median and math.isfinite(float(cells[6]))
     for args, message in (
         ((str(REPO / "models" / "MultiGoal-v0"),), "is not a run folder"),
-        ((str(tiny_run), "--draws", "1"), "--draws must be 2 or more"),
+        ((str(tiny_run), "--draws", "1"), "--draws must be from 2 (a spread) to 10000"),
     ):
         bad = run_module("tools.log_density_spread", *args)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr

@@ -82,13 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--draws", type=int, default=40, help="draws of the diagnostics per run (default 40)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the states and noise (default 0)")
     args = parser.parse_args(argv)
-    if args.draws < 2:
-        parser.error(f"--draws must be 2 or more to give a spread, got {args.draws}")
+    if not 2 <= args.draws <= 10_000:
+        parser.error(f"--draws must be from 2 (a spread) to 10000, got {args.draws}")
     flush_subnormals()
     torch.set_num_threads(1)
     try:
         rows = [spread(run, args.draws, args.seed) for run in args.runs]
-    except UsageError as exc:
+    except (UsageError, ValueError) as exc:  # CheckpointError and MetricsError are ValueErrors
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print("\n".join([HEADER, *rows]))

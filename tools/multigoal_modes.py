@@ -46,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=4, help="K, deterministic transport steps")
     p.add_argument("--seed", type=int, default=0, help="first noise seed (row i uses seed + i)")
     args = p.parse_args(argv)
-    if args.draws < 1 or args.steps < 1 or args.seed < 0:
-        print("error: --draws and --steps must be at least 1, --seed 0 or more", file=sys.stderr)
+    if not (1 <= args.draws <= 1_000_000 and 1 <= args.steps <= 1000 and args.seed >= 0):
+        print("error: --draws must be from 1 to 1000000, --steps from 1 to 1000, --seed 0 or more", file=sys.stderr)
         return 2
     names = " | ".join(f"goal {g} ({x:+.0f}, {y:+.0f})" for g, (x, y) in enumerate(GOALS))
     lines = [f"| model | {names} | least / most |", "|---|" + "---|" * (len(GOALS) + 1)]

@@ -65,14 +65,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the states and u0 drawn")
     args = parser.parse_args(argv)
     flush_subnormals()
-    if args.states < 1:
-        print(f"error: --states must be at least 1, got {args.states}", file=sys.stderr)
+    if not 1 <= args.states <= 1 << 20:
+        print(f"error: --states must be from 1 to {1 << 20}, got {args.states}", file=sys.stderr)
         return 2
     lines = ["| run | prefix network | t | v_ode residual | v_sde residual |", "|---|---|---|---|---|"]
     try:
         for run in args.runs:
             lines += profile(run, args.states, args.seed)
-    except UsageError as exc:
+    except (UsageError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print("\n".join(lines))
