@@ -53,7 +53,7 @@ from training.run.checkpoint import (
     load_checkpoint,
     load_config,
 )
-from training.run.config import TrainConfig
+from training.run.config import TrainConfig, read_config_json
 
 PARITY_TOLERANCE = 1e-5
 TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
@@ -216,7 +216,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        replacing = args.out is not None and (args.out / CARD_FILE).is_file()
+        env = str(read_config_json(args.run_dir).get("env", ""))
+    except ValueError:  # a config.json that does not read back: load_run says so below
+        env = ""
+    replacing = ((args.out or Path("models") / env) / CARD_FILE).is_file()
+    try:
         out, card = export_run(args.run_dir, args.out, args.allow_unfinished)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
