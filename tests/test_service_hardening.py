@@ -362,7 +362,7 @@ def test_bad_cards_are_refused_at_load_with_the_reason(model_dir, monkeypatch, t
         listing = c.get("/models").json()
         assert [m["name"] for m in listing["models"]] == [MODEL]
         refused = listing["refused"]
-        assert "test inference" in refused["wrong-obs-dim"]
+        assert "the actor graph takes obs of width" in refused["wrong-obs-dim"]  # the card disagrees with it
         assert "finite" in refused["infinite-bounds"]
         assert "TRFP_MAX_STEPS" in refused["too-many-steps"]
         assert "ASCII" in refused["modèle"]
