@@ -91,7 +91,7 @@ def test_default_size_model_is_well_under_two_megabytes(tmp_path):
     run = tmp_path / "run"
     args = ["--env", "Walker2d-v5", "--steps", "40", "--learning-starts", "30", "--eval-every", "40"]
     run_module("training.train", *args, "--eval-episodes", "1", "--out", str(run), check=True)
-    _, card = export_run(run, tmp_path / "Walker2d-v5")
+    card = export_run(run, tmp_path / "Walker2d-v5")
     sizes = {name: (tmp_path / "Walker2d-v5" / name).stat().st_size for name in card.files}
     assert max(sizes.values()) < 2_000_000, sizes
     assert card.obs_dim == 17 and card.act_dim == 6
@@ -187,7 +187,7 @@ def test_critic_with_its_own_sizes_exports_with_parity(tmp_path):
         str(run),
         check=True,
     )
-    _, card = export_run(run, tmp_path / "m")  # export itself checks ONNX against PyTorch
+    card = export_run(run, tmp_path / "m")  # export itself checks ONNX against PyTorch
     assert card.training.config["critic_hidden_sizes"] == [16, 16, 16]
     policy = OnnxPolicy(tmp_path / "m")
     assert policy.act(np.zeros((2, 2), np.float32), 1, 4).actions.shape == (2, 2)

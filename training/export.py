@@ -53,7 +53,7 @@ from training.run.checkpoint import (
     load_checkpoint,
     load_config,
 )
-from training.run.config import TrainConfig, read_config_json
+from training.run.config import TrainConfig
 
 PARITY_TOLERANCE = 1e-5
 TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
@@ -172,14 +172,18 @@ def export_state(
     return write_model_folder(out, card, blobs)
 
 
-def export_run(run_dir: Path, out: Path | None = None, allow_unfinished: bool = False) -> tuple[Path, ModelCard]:
-    """Export ``run_dir`` to the model folder ``out`` (default ``models/ENV_ID``); returns
-    the folder and the written card. ``out`` may be an existing model folder (replaced
-    whole once the new one is complete), not any other path."""
+def export_run(run_dir: Path, out: Path, allow_unfinished: bool = False) -> ModelCard:
+    """Export ``run_dir`` to the model folder ``out``; returns the written card."""
     config, state = load_run(run_dir, allow_unfinished)
-    out = Path("models") / config.env if out is None else out
+    return export_to(config, state, out)
+
+
+def export_to(config: TrainConfig, state: Checkpoint, out: Path) -> ModelCard:
+    """``export_state`` for the command line: ``out`` may be an existing model folder
+    (replaced whole once the new one is complete), not any other path; refusals and write
+    errors are one ``UsageError``."""
     try:
-        return out, export_state(config, state, out)
+        return export_state(config, state, out)
     except FileExistsError as exc:
         raise UsageError(f"--out {exc}") from None
     except OSError as exc:
@@ -216,12 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        env = str(read_config_json(args.run_dir).get("env", ""))
-    except ValueError:  # a config.json that does not read back: load_run says so below
-        env = ""
-    replacing = ((args.out or Path("models") / env) / CARD_FILE).is_file()
-    try:
-        out, card = export_run(args.run_dir, args.out, args.allow_unfinished)
+        config, state = load_run(args.run_dir, args.allow_unfinished)
+        out = args.out or Path("models") / config.env
+        replacing = (out / CARD_FILE).is_file()
+        card = export_to(config, state, out)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from training.run.config import CONFIG_FILE, TrainConfig
+from training.run.config import CONFIG_FILE, TrainConfig, read_json_file
 from training.run.files import atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:  # the state file needs torch; the rest of a checkpoint does not
@@ -72,20 +72,14 @@ def save_config(run_dir: Path, config: TrainConfig, precision_changes: list[dict
     atomic_write_text(run_dir / CONFIG_FILE, json.dumps(data, indent=2) + "\n")
 
 
-def _read_config(run_dir: Path) -> dict:
-    return json.loads((run_dir / CONFIG_FILE).read_text())
+def _read_config(run_dir: Path):
+    return read_json_file(run_dir / CONFIG_FILE)
 
 
 def load_config(run_dir: Path) -> TrainConfig:
     """Read ``config.json`` of a run folder; a missing, unreadable or malformed one is a
     ``ValueError`` (naming the file where it cannot be read)."""
-    path = run_dir / CONFIG_FILE
-    try:
-        data = _read_config(run_dir)
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
-        raise ValueError(f"{path} is not valid JSON ({exc})") from None
+    data = _read_config(run_dir)
     if isinstance(data, dict):
         data.pop(PRECISION_CHANGES, None)
     return TrainConfig.from_dict(data)  # its errors name the key; callers name the file

@@ -21,6 +21,17 @@ MAX_SEED = 2**32 - 1  # numpy's and the envs' seed range; torch takes it too
 MAX_WIDTH = 1 << 16  # widest hidden layer accepted (a typo of extra digits is refused, not allocated)
 
 
+def read_json_file(path: Path):
+    """The JSON value in ``path``; a file that cannot be read or is not JSON is a
+    ``ValueError`` naming it."""
+    try:
+        return json.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{path} is not valid JSON ({exc})") from None
+
+
 def read_config_json(run_dir: Path) -> dict:
     """A run folder's ``config.json`` as a JSON object (any trainer's: TRFP or the SAC
     baseline), ``{}`` where there is none; unreadable, not JSON, or not an object is a
@@ -28,12 +39,7 @@ def read_config_json(run_dir: Path) -> dict:
     path = run_dir / CONFIG_FILE
     if not path.exists():
         return {}
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
-        raise ValueError(f"{path} is not valid JSON ({exc})") from None
+    data = read_json_file(path)
     if not isinstance(data, dict):
         raise ValueError(f"{path} is not a JSON object of fields")
     return data
