@@ -8,6 +8,7 @@ from model_format.card import (
     ONNX_FILES,
     POLICY_FILE,
     PREFIX_ACTOR_FILE,
+    READABLE_VERSIONS,
     TIME_TOLERANCE,
     ActionSpec,
     EvalResult,
@@ -25,6 +26,7 @@ from model_format.card import (
     read_card,
     read_verified,
     sha256_file,
+    steps_refusal,
     transport_plan,
     write_model_folder,
 )
@@ -34,6 +36,7 @@ __all__ = [
     "CARD_FILE",
     "CRITIC_FILE",
     "FORMAT_VERSION",
+    "READABLE_VERSIONS",
     "ONNX_FILES",
     "POLICY_FILE",
     "PREFIX_ACTOR_FILE",
@@ -54,6 +57,7 @@ __all__ = [
     "read_card",
     "read_verified",
     "sha256_file",
+    "steps_refusal",
     "transport_plan",
     "write_model_folder",
 ]

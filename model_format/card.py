@@ -29,7 +29,11 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-FORMAT_VERSION = 1
+# Version 2: ``policy.onnx`` follows ``transport_plan``'s rule for every step count. A
+# version 1 graph integrates on the grid i / steps, which agrees with it only for steps 1
+# and K: runtimes read version 1 folders and sample other step counts step by step.
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 CARD_FILE = "model.json"
 ACTOR_FILE = "actor.onnx"
 CRITIC_FILE = "critic.onnx"
@@ -165,11 +169,17 @@ class ModelCard(_Strict):
     eval: dict[str, EvalResult] = Field(default_factory=dict, description="final returns keyed by protocol name")
     files: dict[str, str] = Field(default_factory=dict, description="sha256 hex digest of each ONNX file")
 
+    def policy_graph_plans(self, n_steps: int) -> bool:
+        """Whether ``policy.onnx`` samples ``n_steps`` by ``transport_plan``'s rule (every
+        count from format version 2; a version 1 graph only steps 1 and K)."""
+        return self.format_version >= 2 or n_steps in (1, self.sampler.steps)
+
     @model_validator(mode="after")
     def _consistent(self) -> ModelCard:
-        if self.format_version != FORMAT_VERSION:
+        if self.format_version not in READABLE_VERSIONS:
             raise ValueError(
-                f"format_version {self.format_version} is not supported (this code reads version {FORMAT_VERSION})"
+                f"format_version {self.format_version} is not supported (this code reads versions "
+                f"{', '.join(map(str, READABLE_VERSIONS))})"
             )
         if len(self.action.low) != self.act_dim or len(self.action.high) != self.act_dim:
             raise ValueError("action.low and action.high must each have act_dim values")
@@ -345,36 +355,68 @@ class Step:
     prefix: bool = True  # starts inside the ODE prefix: the field is v_ode (else v_sde)
 
 
-def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list[Step]:
-    """The steps taken for ``n_steps`` flow steps on the grid ``t_k = k / n_steps``.
-
-    The rule, shared by training, export and serving:
-
-    - a step uses the second-order solver (Heun, if the sampler's solver is Heun) only when
-      it ends inside the ODE prefix ``[0, (K-L)/K]``, where flow straightening trains the
-      field, and adds no noise; a step ending later is an Euler step, so the field is never
-      evaluated at times nothing trained (e.g. one-step sampling is one Euler step from
-      t=0, dt=1, unless L=0 makes the whole interval the prefix);
-    - ``stochastic``: the last ``min(L, n_steps)`` steps add ``sigma * eps`` (the
-      training sampler when ``n_steps == K``); otherwise the tail is dropped (Sec. 4.5);
-    - a step that starts inside the prefix (``t0 < (K-L)/K``) is a prefix step: with a
-      separate prefix network it is integrated by v_ode, Heun's corrector at ``(K-L)/K``
-      included; later steps and noisy steps use v_sde (one-step sampling, tail dropped,
-      is a prefix step).
-    """
+def steps_refusal(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> str | None:
+    """Why a request's ``n_steps`` has no plan under ``transport_plan``'s rule (None when it
+    has one): the message names the step counts this sampler takes."""
+    k, tail = sampler.steps, sampler.tail
     if n_steps < 1:
-        raise ValueError("n_steps must be at least 1")
-    prefix_end = sampler.prefix_end
-    n_noisy = min(sampler.tail, n_steps) if stochastic else 0
+        return f"steps must be at least 1, got {n_steps}"
+    if tail == 0 or (n_steps == 1 and not stochastic):
+        return None
+    if tail == k:  # no ODE prefix: only the trained tail itself
+        if n_steps == k:
+            return None
+        one = "" if stochastic else " or 1"
+        return f"this model has no ODE prefix (L = K = {k}): steps must be {k}{one}"
+    if n_steps > tail:
+        return None
+    why = f"its last L={tail} steps are the trained stochastic tail, which follows at least one ODE prefix step"
+    if stochastic:
+        return f"a stochastic request needs steps >= {tail + 1} with this model: {why} (steps=1 is deterministic only)"
+    return f"steps must be 1 (one-step sampling) or at least {tail + 1} with this model: {why}"
+
+
+def transport_plan(n_steps: int, sampler: SamplerSpec, stochastic: bool) -> list[Step]:
+    """The steps a request with ``n_steps`` flow steps takes (format version 2).
+
+    The rule, shared by training, export and serving, with K steps, L tail steps and the
+    prefix ``[0, tau]``, ``tau = (K-L)/K``:
+
+    - The tail keeps the grid it was trained on: its L steps run from ``tau + j/K`` to
+      ``tau + (j+1)/K`` (Euler, v_sde), adding ``sigma * eps`` when ``stochastic``
+      (Eq. hybrid_transition) and without the noise otherwise (Sec. 4.5).
+    - ``n_steps`` sets how finely the ODE prefix is integrated (Sec. 4.1: the straightened
+      prefix "with fewer steps, potentially reducing to a single step"): ``n_steps - L``
+      equal steps over ``[0, tau]``, Heun when the sampler's solver is Heun, by v_ode.
+      ``n_steps == K`` is the training sampler.
+    - ``n_steps == 1``, deterministic: one-step sampling, a single Euler step from t = 0 to
+      1 by the prefix field (tail length 0, the paper's one-step protocol), which flow
+      straightening trains to land where the whole sampler does (by v_sde when L = K).
+    - ``L = 0``: the whole interval is the prefix, ``n_steps`` steps over ``[0, 1]``.
+
+    So the field is evaluated only where a loss trains it: the prefix field at prefix
+    times, the tail at its own grid. Other step counts raise ``ValueError`` with
+    ``steps_refusal``'s message.
+    """
+    refusal = steps_refusal(n_steps, sampler, stochastic)
+    if refusal is not None:
+        raise ValueError(refusal)
+    k, tail = sampler.steps, sampler.tail
+    heun = sampler.solver == "heun"
+    if tail and n_steps == 1 and not stochastic:
+        # The one-step jump is the straightened prefix field's, whose target is the end of
+        # the whole (noise-free) sampler; Heun's corrector would query t = 1, outside it.
+        return [Step(0.0, 1.0, second_order=False, noisy=False, prefix=tail < k)]
+    n_prefix = n_steps - tail
     plan = []
-    for i in range(n_steps):
-        t0, t1 = i / n_steps, (i + 1) / n_steps
-        noisy = i >= n_steps - n_noisy
-        # A noisy step is the tail's Euler transition (Eq. hybrid_transition), even where a
-        # step count other than K ends it inside the prefix; it needs sigma, which only
-        # v_sde has.
-        heun = sampler.solver == "heun" and t1 <= prefix_end + TIME_TOLERANCE and not noisy
-        plan.append(Step(t0, t1, heun, noisy=noisy, prefix=t0 < prefix_end - TIME_TOLERANCE and not noisy))
+    for i in range(n_prefix):
+        # i (K-L) / (n_prefix K), one division of exact integers: bit for bit i / K when
+        # n_steps == K, the grid training samples on.
+        t0, t1 = i * (k - tail) / (n_prefix * k), (i + 1) * (k - tail) / (n_prefix * k)
+        plan.append(Step(t0, t1, second_order=heun, noisy=False, prefix=True))
+    for j in range(tail):
+        t0, t1 = (k - tail + j) / k, (k - tail + j + 1) / k
+        plan.append(Step(t0, t1, second_order=False, noisy=stochastic, prefix=False))
     return plan
 
 

@@ -262,7 +262,7 @@ class OnnxPolicy:
         plan = self.plan(steps, deterministic)
         nfe = actor_evaluations(plan) * u0.shape[1]
         sessions = self.wide if obs.shape[0] * nfe >= WIDE_MIN_WORK else self.narrow
-        if deterministic:
+        if deterministic and self.card.policy_graph_plans(steps):
             actions, q = sessions.policy.run(None, {"obs": obs, "noise": u0, "steps": np.array(steps, np.int64)})
         else:
             actions, q = self.sample_with_step_graph(obs, u0, plan, eps, sessions)

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from model_format import steps_refusal
 from model_format.runtime import Actions, OnnxPolicy
 from service.auth import key_matches
 from service.batching import Batcher, call_work, run_policy, runs_inline
@@ -97,12 +98,18 @@ class ActingCore:
             raise UnknownModel(f"unknown model {shown(name)}; loaded: {loaded}")
         return name, policy
 
-    def sampler_settings(self, policy: OnnxPolicy, steps: int | None, candidates: int | None) -> tuple[int, int]:
-        """Steps and candidates of a request: the card's defaults filled in, limits checked."""
+    def sampler_settings(
+        self, policy: OnnxPolicy, steps: int | None, candidates: int | None, deterministic: bool
+    ) -> tuple[int, int]:
+        """Steps and candidates of a request: the card's defaults filled in, limits and the
+        step rule (``model_format.steps_refusal``) checked."""
         steps = steps if steps is not None else policy.card.sampler.steps
         candidates = candidates if candidates is not None else policy.card.sampler.default_candidates
         if steps > self.settings.max_steps:
             raise OverLimit(f"steps must be at most {self.settings.max_steps}, got {steps}", "steps")
+        refusal = steps_refusal(steps, policy.card.sampler, stochastic=not deterministic)
+        if refusal is not None:
+            raise InvalidInput(refusal, "steps")
         if candidates > self.settings.max_candidates:
             raise OverLimit(
                 f"candidates must be at most {self.settings.max_candidates}, got {candidates}", "candidates"
@@ -129,7 +136,7 @@ class ActingCore:
         gone (checked before heavy work starts); ``field`` names the observations in errors."""
         self.authenticate(api_key, authorization)
         name, policy = self.find_model(model)
-        steps, candidates = self.sampler_settings(policy, steps, candidates)
+        steps, candidates = self.sampler_settings(policy, steps, candidates, deterministic)
         obs = observations(policy)
         work = call_work(policy, obs.shape[0], steps, candidates, deterministic)
         if work > self.settings.max_work:

@@ -50,7 +50,7 @@ def test_eval_cli_multigoal_reports_returns_latency_and_goals(server):
     assert summary["act_requests"] == sum(summary["lengths"])
 
 
-@pytest.mark.parametrize("extra", [[], ["--num-envs", "2"], ["--stochastic"]])
+@pytest.mark.parametrize("extra", [[], ["--num-envs", "2"], ["--stochastic", "--steps", "2"]])
 def test_eval_cli_same_seed_same_episodes(server, extra):
     args = ["--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--steps", "1", "--json", *extra]
     first, again, other = (eval_cli(*args, "--seed", seed) for seed in ("3", "3", "4"))
@@ -60,10 +60,10 @@ def test_eval_cli_same_seed_same_episodes(server, extra):
 
 
 def test_eval_cli_human_output_with_options(server):
-    args = ["--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--steps", "1", "--candidates", "2"]
+    args = ["--env", "MultiGoal-v0", "--url", server, "--episodes", "2", "--steps", "2", "--candidates", "2"]
     proc = eval_cli(*args, "--stochastic", "--num-envs", "2")
     assert proc.returncode == 0, proc.stderr
-    assert "K=1 N=2 stochastic, NFE 2 per action" in proc.stdout
+    assert "K=2 N=2 stochastic, NFE 6 per action" in proc.stdout  # a Heun prefix step and the tail's
     assert "return" in proc.stdout and "p50" in proc.stdout and "goals" in proc.stdout
 
 

@@ -230,7 +230,7 @@ def test_the_model_format_pages_python_reproduces_policy_onnx(monkeypatch):
     policy = OnnxPolicy(REPO / "models" / "Walker2d-v5")
     obs = np.random.default_rng(1).standard_normal((3, 17)).astype(np.float32)
     noise = np.random.default_rng(2).standard_normal((3, 4, 6)).astype(np.float32)
-    for steps in (1, 2, 4):
+    for steps in (1, 2, 3, 4, 8):
         expected = policy.act_with_noise(obs, noise, np.zeros((0, 3, 4, 6), np.float32), steps, True).actions
         got = scope["act"](obs, n_steps=steps, candidates=4, rng=Drawn(noise))
         np.testing.assert_allclose(got, expected, atol=1e-5)

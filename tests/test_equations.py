@@ -109,16 +109,41 @@ def test_transport_plan_prefix_heun_tail_euler_and_one_step_euler():
     assert gradient_cut(4, 1) == 3 and gradient_cut(4, 0) == 3 and gradient_cut(4, 2) == 2
 
 
-def test_a_noisy_step_is_an_euler_step_even_inside_the_prefix():
-    # K=8, L=2 sampled in 4 stochastic steps: the noisy steps 2 and 3 start at 0.5 and 0.75,
-    # step 2 ends at the prefix's end (0.75). The tail transition (Eq. hybrid_transition) is
-    # an Euler step plus noise, so neither is Heun, and the tail sampler accepts the plan.
+def test_fewer_steps_compress_the_prefix_and_the_tail_keeps_its_trained_grid():
+    # K=8, L=2 sampled in 4 stochastic steps: two Heun steps over the prefix [0, 0.75],
+    # then the tail's two noisy Euler steps at 0.75 and 0.875 with dt = 1/8, as trained.
     spec = SamplerSpec(steps=8, tail=2, solver="heun", default_candidates=1)
     plan = transport_plan(4, spec, stochastic=True)
-    assert [(s.second_order, s.noisy) for s in plan] == [(True, False), (True, False), (False, True), (False, True)]
+    assert [(s.t0, s.t1, s.second_order, s.noisy) for s in plan] == [
+        (0.0, 0.375, True, False),
+        (0.375, 0.75, True, False),
+        (0.75, 0.875, False, True),
+        (0.875, 1.0, False, True),
+    ]
     field = lambda obs, u, t: (torch.ones_like(u), torch.zeros_like(u))  # noqa: E731 - v = 1, sigma = 1
     u, _, _ = stochastic_tail(field, None, torch.zeros(3, 2), plan, torch.zeros(4, 3, 2))
     torch.testing.assert_close(u, torch.ones(3, 2))  # v = 1 integrated over [0, 1]
+    # Two steps leave no prefix step before the tail: refused, naming the counts it takes.
+    with pytest.raises(ValueError, match=r"steps must be 1 \(one-step sampling\) or at least 3"):
+        transport_plan(2, spec, stochastic=False)
+
+
+@pytest.mark.parametrize("k,tail", [(4, 1), (3, 1), (7, 2), (5, 0), (6, 6)])
+def test_the_plan_of_k_steps_is_the_training_grid_bit_for_bit(k, tail):
+    # Training samples on t = i / K; the rule's prefix times i (K-L) / ((K-L) K) must be the
+    # same floats, or a resumed run would no longer match the run it continues.
+    spec = SamplerSpec(steps=k, tail=tail, solver="heun", default_candidates=1)
+    for stochastic in (False, True):
+        plan = transport_plan(k, spec, stochastic=stochastic)
+        assert [(s.t0, s.t1) for s in plan] == [(i / k, (i + 1) / k) for i in range(k)]
+        assert [s.prefix for s in plan] == [i < k - tail for i in range(k)]
+        assert [s.noisy for s in plan] == [stochastic and i >= k - tail for i in range(k)]
+
+
+def test_with_no_tail_every_step_is_a_prefix_step():
+    spec = SamplerSpec(steps=4, tail=0, solver="heun", default_candidates=1)
+    plan = transport_plan(2, spec, stochastic=True)
+    assert [(s.t0, s.t1, s.second_order, s.noisy) for s in plan] == [(0.0, 0.5, True, False), (0.5, 1.0, True, False)]
 
 
 def test_mish_matches_torch_and_its_gradient_is_right():

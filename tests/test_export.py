@@ -13,7 +13,7 @@ import torch
 
 from model_format import read_card, transport_plan
 from model_format.runtime import OnnxPolicy
-from tests.conftest import call_main, run_module
+from tests.conftest import REPO, call_main, run_module
 from training.algo.flow import score_candidates
 from training.export import build_networks, export_run, parity_gap
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
@@ -209,3 +209,55 @@ def test_onnx_weights_load_back_into_torch(tiny_run, tiny_model):
         for a, b in zip(actor(obs, u, t), fresh_actor(obs, u, t)):
             assert torch.equal(a, b)
         assert torch.allclose(critic(obs, u), fresh_critic(obs, u), atol=0, rtol=0)
+
+
+# A folder the previous format version wrote (separate prefix, K=4, L=1): its policy.onnx
+# integrates on the grid i / steps, which the step rule follows only for steps 1 and K.
+FORMAT_V1_FOLDER = REPO / "tests" / "data" / "format-v1" / "MultiGoal-v0"
+
+
+def _deterministic_actions(policy: OnnxPolicy, steps: int) -> np.ndarray:
+    rng = np.random.default_rng(steps)
+    obs = rng.standard_normal((8, policy.card.obs_dim)).astype(np.float32)
+    u0 = rng.standard_normal((8, 3, policy.card.act_dim)).astype(np.float32)
+    return policy.act_with_noise(obs, u0, np.empty((0, 8, 3, policy.card.act_dim), np.float32), steps, True).actions
+
+
+def test_a_version_1_folder_is_served_by_the_current_rule_and_upgrades_in_place(tmp_path):
+    from training.export import main as export_main
+
+    old = OnnxPolicy(FORMAT_V1_FOLDER)
+    assert old.card.format_version == 1 and old.card.sampler.prefix_network == "separate"
+    folder = tmp_path / FORMAT_V1_FOLDER.name
+    shutil.copytree(FORMAT_V1_FOLDER, folder)
+    assert call_main(export_main, "--upgrade", str(folder)) == (0, "")
+    new = OnnxPolicy(folder)
+    assert new.card.format_version == 2 and new.card.eval == old.card.eval
+    for name in ("actor.onnx", "critic.onnx", "prefix_actor.onnx"):  # only the policy graph is rebuilt
+        assert (folder / name).read_bytes() == (FORMAT_V1_FOLDER / name).read_bytes()
+    assert (folder / "policy.onnx").read_bytes() != (FORMAT_V1_FOLDER / "policy.onnx").read_bytes()
+    for steps in (1, 2, 3, 4, 8):
+        # The old folder samples steps other than 1 and K step by step, the new one in its
+        # rebuilt graph: the same actions either way.
+        np.testing.assert_allclose(_deterministic_actions(old, steps), _deterministic_actions(new, steps), atol=1e-5)
+    # The old graph itself follows the old grid at 2 steps: what the step-by-step path avoids.
+    rng = np.random.default_rng(2)
+    feed = {
+        "obs": rng.standard_normal((8, old.card.obs_dim)).astype(np.float32),
+        "noise": rng.standard_normal((8, 3, old.card.act_dim)).astype(np.float32),
+        "steps": np.array(2, np.int64),
+    }
+    (old_graph_actions, _) = old.narrow.policy.run(None, feed)
+    assert np.abs(old_graph_actions - new.narrow.policy.run(None, feed)[0]).max() > 1e-3
+    card_bytes = (folder / "model.json").read_bytes()
+    assert call_main(export_main, "--upgrade", str(folder)) == (0, "")  # already current: left as it is
+    assert (folder / "model.json").read_bytes() == card_bytes
+
+
+def test_upgrade_refuses_what_is_not_a_model_folder(tmp_path):
+    from training.export import main as export_main
+
+    code, err = call_main(export_main, "--upgrade", str(tmp_path))
+    assert code == 2 and "model.json" in err
+    code, err = call_main(export_main, "--upgrade", str(tmp_path), "--out", str(tmp_path / "x"))
+    assert code == 2 and "--out" in err

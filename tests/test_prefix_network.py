@@ -47,8 +47,15 @@ def test_step_rule_assigns_prefix_steps_to_v_ode():
     assert [s.prefix for s in transport_plan(4, spec, stochastic=True)] == [True, True, True, False]
     assert [s.prefix for s in transport_plan(4, spec, stochastic=False)] == [True, True, True, False]
     assert [s.prefix for s in transport_plan(1, spec, stochastic=False)] == [True]  # one-step: v_ode at t=0
-    assert [s.prefix for s in transport_plan(1, spec, stochastic=True)] == [False]  # a noisy step needs sigma
-    assert [s.prefix for s in transport_plan(8, spec, stochastic=False)] == [True] * 6 + [False] * 2
+    # Eight steps refine the prefix (seven Heun steps by v_ode); the tail stays v_sde's one
+    # step at t = 0.75, the only time the RL loss trains it.
+    for stochastic in (False, True):
+        plan = transport_plan(8, spec, stochastic=stochastic)
+        assert [s.prefix for s in plan] == [True] * 7 + [False]
+        assert (plan[-1].t0, plan[-1].t1, plan[-1].noisy) == (0.75, 1.0, stochastic)
+    # A stochastic one-step request would evaluate v_sde at t = 0, where nothing trains it.
+    with pytest.raises(ValueError, match="stochastic request needs steps >= 2"):
+        transport_plan(1, spec, stochastic=True)
 
 
 @pytest.mark.parametrize("flow_steps", [1, 2, 4])
@@ -195,14 +202,17 @@ def test_log_density_samples_average_to_the_logged_diagnostics():
     assert surrogate.shape == mc.shape == (8 * MC_SAMPLES,)
 
 
-@pytest.mark.parametrize("steps", [1, 2, 4, 8])
-@pytest.mark.parametrize("deterministic", [True, False])
+@pytest.mark.parametrize(
+    "steps,deterministic", [(1, True), (2, True), (3, True), (4, True), (8, True), (2, False), (4, False), (8, False)]
+)
 def test_separate_model_serves_what_pytorch_samples(separate_run, steps, deterministic):
     run, model = separate_run
     from training.run.checkpoint import load_config
 
     fields, critic = build_networks(load_config(run), load_checkpoint(run)[0])
     policy = OnnxPolicy(model)
+    with pytest.raises(ValueError, match="stochastic request needs steps >= 2"):
+        policy.act(np.zeros((1, policy.card.obs_dim), np.float32), 1, 3, deterministic=False)
     rng = np.random.default_rng(steps)
     obs = rng.standard_normal((6, policy.card.obs_dim)).astype(np.float32)
     u0, eps = policy.noise(6, steps, 3, deterministic, seed=11)

@@ -42,7 +42,8 @@ def test_single_observation(client):
         (1, 4, True, 4),
         (2, 1, True, 2 + 1),
         (4, 2, False, (3 * 2 + 1) * 2),
-        (8, 1, True, 6 * 2 + 2),
+        (8, 1, True, 7 * 2 + 1),  # seven Heun steps over the prefix, then the tail step
+        (2, 3, False, (2 + 1) * 3),
     ],
 )
 def test_nfe_counts_every_actor_evaluation(client, steps, candidates, deterministic, nfe):
@@ -93,6 +94,7 @@ def test_actions_stay_inside_the_bounds(client, deterministic):
         ({"observations": [[0.0, 0.0]] * 65}, 422, "observations", "at most 64 observations"),
         ({"observation": [1, 2], "steps": 0}, 422, "steps", "greater than or equal to 1"),
         ({"observation": [1, 2], "steps": 33}, 422, "steps", "at most 32"),
+        ({"observation": [1, 2], "steps": 1, "deterministic": False}, 422, "steps", "needs steps >= 2"),
         ({"observation": [1, 2], "steps": "4"}, 422, "steps", "valid integer"),
         ({"observation": [1, 2], "steps": 10**30}, 422, "steps", "at most 32"),
         ({"observation": [1, 2], "candidates": 0}, 422, "candidates", "greater than or equal to 1"),

@@ -127,7 +127,15 @@ def _with(**changes):
     return change
 
 
+def _stochastic_one_step(request):
+    # The tail is trained only after the prefix: a one-step stochastic request has no plan.
+    request.parameters["steps"].int64_param = 1
+    request.parameters["deterministic"].bool_param = False
+    return request
+
+
 BAD = [
+    (_stochastic_one_step, "INVALID_ARGUMENT", "stochastic request needs steps >= 2"),
     (_with(model_name="nope"), "NOT_FOUND", "unknown model 'nope'"),
     (_with(model_version="7"), "NOT_FOUND", "only version 1"),
     # A client's string echoed whole would overflow gRPC's 16 KB metadata limit.

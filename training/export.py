@@ -1,11 +1,18 @@
 """Export a trained run to a self-describing model folder.
 
     python -m training.export RUN_DIR [--out models/NAME]
+    python -m training.export --upgrade MODEL_DIR [MODEL_DIR ...]
 
 Writes ``actor.onnx``, ``critic.onnx``, ``policy.onnx`` (plus ``prefix_actor.onnx`` for a
 separate prefix network) and ``model.json`` (see ``model_format``) into a temporary
 folder and renames it into place, after checking that ONNX Runtime reproduces the
 PyTorch sampler on random inputs.
+
+``--upgrade`` brings a model folder of an older format version to the current one in
+place: a version 1 ``policy.onnx`` integrates on the grid ``i / steps``, which the step
+rule (``model_format.transport_plan``) follows only for steps 1 and K, so the graph is
+rebuilt from the folder's own weights, checked to give the old graph's actions for steps 1
+and K (the card's recorded evaluations stay true), and swapped in with a new card.
 
 The trainer writes its snapshots with the same code (``write_snapshots``): at every
 evaluation ``RUN/last/`` is the policy just evaluated and ``RUN/best/`` the one whose
@@ -23,6 +30,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
 
 from envs import UsageError
@@ -30,21 +38,31 @@ from model_format import (
     ACTOR_FILE,
     CARD_FILE,
     CRITIC_FILE,
+    FORMAT_VERSION,
     POLICY_FILE,
     PREFIX_ACTOR_FILE,
     ActionSpec,
     EvalResult,
     ModelCard,
+    ModelFolderError,
     SnapshotInfo,
     TimeEncoding,
     TrainingInfo,
+    read_verified,
     transport_plan,
     write_model_folder,
 )
 from training.algo.agent import build_actors, build_critic, build_sampler
 from training.algo.flow import score_candidates
 from training.algo.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
-from training.algo.onnx_graphs import actor_model, critic_model, policy_model, prefix_actor_model
+from training.algo.onnx_graphs import (
+    actor_model,
+    critic_model,
+    load_actor_weights,
+    load_critic_weights,
+    policy_model,
+    prefix_actor_model,
+)
 from training.run.checkpoint import (
     CONFIG_FILE,
     Checkpoint,
@@ -190,6 +208,59 @@ def export_to(config: TrainConfig, state: Checkpoint, out: Path) -> ModelCard:
         raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
 
 
+def upgrade_folder(folder: Path) -> ModelCard | None:
+    """Rebuild an older format version's ``policy.onnx`` in place (the module docstring);
+    None when ``folder`` is already current. Raises ``ModelFolderError`` for a folder that
+    is not a readable model folder, and ``RuntimeError``, writing nothing, when the new
+    graph does not reproduce PyTorch or the old graph."""
+    import onnxruntime as ort
+
+    verified = read_verified(folder)
+    card = verified.card
+    if card.format_version == FORMAT_VERSION:
+        return None
+    try:
+        config = TrainConfig.from_dict(card.training.config)
+    except ValueError as exc:
+        raise ModelFolderError(f"{folder}: its card's training config cannot rebuild the networks: {exc}") from None
+    actor, ode_actor = build_actors(config, card.obs_dim, card.act_dim)
+    critic = build_critic(config, card.obs_dim, card.act_dim)
+    graphs = {name: onnx.load_model_from_string(data) for name, data in verified.graphs.items()}
+    try:
+        load_actor_weights(graphs[ACTOR_FILE], actor)
+        load_critic_weights(graphs[CRITIC_FILE], critic)
+        if ode_actor is not None:
+            load_actor_weights(graphs[PREFIX_ACTOR_FILE], ode_actor)
+    except (ValueError, KeyError) as exc:
+        raise ModelFolderError(f"{folder}: its graphs do not fit its card's network sizes ({exc})") from None
+    fields = VelocityFields((ode_actor or actor).eval(), actor.eval())
+    critic.eval()
+    new_card = card.model_copy(update={"format_version": FORMAT_VERSION})
+    metadata = {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(FORMAT_VERSION)}
+    blobs = dict(verified.graphs)
+    blobs[POLICY_FILE] = policy_model(fields, critic, new_card, metadata).SerializeToString()
+    gap = check_parity(fields, critic, new_card, blobs)
+    if gap > PARITY_TOLERANCE:
+        raise RuntimeError(f"{folder}: the rebuilt policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
+    old, new = (
+        ort.InferenceSession(blobs_, providers=["CPUExecutionProvider"])
+        for blobs_ in (verified.graphs[POLICY_FILE], blobs[POLICY_FILE])
+    )
+    rng = np.random.default_rng(1)
+    for steps in (1, card.sampler.steps):
+        feed = {
+            "obs": rng.standard_normal((16, card.obs_dim)).astype(np.float32),
+            "noise": rng.standard_normal((16, 4, card.act_dim)).astype(np.float32),
+            "steps": np.array(steps, np.int64),
+        }
+        change = float(np.abs(old.run(None, feed)[0] - new.run(None, feed)[0]).max())
+        if change > PARITY_TOLERANCE:
+            raise RuntimeError(
+                f"{folder}: the rebuilt policy.onnx changes {steps}-step actions by {change:.2e}; nothing written"
+            )
+    return write_model_folder(folder, new_card, blobs)
+
+
 BEST_DIR = "best"
 LAST_DIR = "last"
 
@@ -213,12 +284,25 @@ def write_snapshots(run_dir: Path, config: TrainConfig, state: Checkpoint, best:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; user mistakes print one line and exit with code 2."""
     parser = argparse.ArgumentParser(prog="python -m training.export", description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dir", type=Path, help="a run folder written by training.train")
+    parser.add_argument("run_dir", type=Path, nargs="?", help="a run folder written by training.train")
     parser.add_argument("--out", type=Path, default=None, help="model folder to write (default: models/ENV_ID)")
     parser.add_argument(
         "--allow-unfinished", action="store_true", help="export a checkpoint of a run that has not reached --steps"
     )
+    parser.add_argument(
+        "--upgrade",
+        type=Path,
+        nargs="+",
+        metavar="MODEL_DIR",
+        help=f"bring model folders of an older format version to version {FORMAT_VERSION}, in place",
+    )
     args = parser.parse_args(argv)
+    if (args.run_dir is None) == (args.upgrade is None):
+        parser.error("give either RUN_DIR or --upgrade MODEL_DIR ...")
+    if args.upgrade is not None:
+        if args.out is not None or args.allow_unfinished:
+            parser.error("--out and --allow-unfinished go with RUN_DIR; --upgrade rewrites each folder in place")
+        return upgrade_main(args.upgrade)
     try:
         config, state = load_run(args.run_dir, args.allow_unfinished)
         out = args.out or Path("models") / config.env
@@ -230,6 +314,28 @@ def main(argv: list[str] | None = None) -> int:
     sizes = ", ".join(f"{n} {(out / n).stat().st_size / 1e6:.2f} MB" for n in card.files)
     print(f"wrote {out} ({sizes})" + (", replacing the model folder that was there" if replacing else ""))
     return 0
+
+
+def upgrade_main(folders: list[Path]) -> int:
+    """``--upgrade``: each folder brought to the current format version, or one line saying
+    why not (exit code 2 if any was refused)."""
+    status = 0
+    for folder in folders:
+        try:
+            card = upgrade_folder(folder)
+        except (ModelFolderError, RuntimeError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            status = 2
+            continue
+        except OSError as exc:
+            print(f"error: cannot write {folder}: {exc.strerror or exc}", file=sys.stderr)
+            status = 2
+            continue
+        if card is None:
+            print(f"{folder} is already format version {FORMAT_VERSION}")
+        else:
+            print(f"upgraded {folder} to format version {FORMAT_VERSION} (policy.onnx rebuilt)")
+    return status
 
 
 if __name__ == "__main__":

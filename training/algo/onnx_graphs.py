@@ -246,28 +246,40 @@ def _transport_step(
     ode_w: ActorWeights,
     separate: bool,
     card: ModelCard,
-    dt: str,
+    n_prefix: str,
     obs_rep: str,
     ones_col: str,
 ) -> onnx.GraphProto:
     """The Loop body ``(iteration, cond, u) -> (cond, u_next)``: one step of the step rule.
 
-    A Heun step (Heun solver, step ends inside the prefix) uses v_ode for both
-    evaluations; an Euler step uses v_ode when it starts inside the prefix, else v_sde.
+    Iterations ``i < n_prefix`` (``steps - L``) are prefix steps from ``i (K-L) / (n_prefix
+    K)`` to the next, Heun when the solver is Heun, by v_ode; the last L are the tail's
+    Euler steps on its trained grid ``(K-L+j)/K``, by v_sde, the noise dropped.
     """
     f32 = lambda hint, v: g.const(hint, np.array(v, dtype=np.float32))  # noqa: E731
-    prefix_end = card.sampler.prefix_end
+    i64 = lambda hint, v: g.const(hint, np.array(v, dtype=np.int64))  # noqa: E731
+    k, tail = card.sampler.steps, card.sampler.tail
     body = g.sub()
-    t0 = body.op("Mul", [body.op("Cast", ["iter"], to=FLOAT), dt])
-    t1 = body.op("Add", [t0, dt])
+    is_prefix = body.op("Less", ["iter", n_prefix])
+    # Prefix times: one float division of exact integers, as transport_plan computes them
+    # (Max(., 1) keeps the unused division finite when there is no prefix, L = K).
+    prefix_cells = body.op("Mul", [body.op("Max", [n_prefix, i64("one_i", 1)]), i64("k_i", k)])
+    per_prefix = body.op("Cast", [prefix_cells], to=FLOAT)
+
+    def prefix_t(i: str) -> str:  # i (K-L) / (n_prefix K)
+        return body.op("Div", [body.op("Cast", [body.op("Mul", [i, i64("width_i", k - tail)])], to=FLOAT), per_prefix])
+
+    tail_index = body.op("Add", [body.op("Sub", ["iter", n_prefix]), i64("tail_start_i", k - tail)])
+
+    def tail_t(i: str) -> str:  # i / K
+        return body.op("Div", [body.op("Cast", [i], to=FLOAT), f32("k_f", float(k))])
+
+    next_iter = body.op("Add", ["iter", i64("step_i", 1)])
+    t0 = body.op("Where", [is_prefix, prefix_t("iter"), tail_t(tail_index)])
+    t1 = body.op("Where", [is_prefix, prefix_t(next_iter), tail_t(body.op("Add", [tail_index, i64("next_i", 1)]))])
+    dt = body.op("Sub", [t1, t0])
     t0_col, t1_col = body.op("Mul", [ones_col, t0]), body.op("Mul", [ones_col, t1])
-    use_heun = body.op(
-        "And",
-        [
-            g.const("heun_solver", np.array(card.sampler.solver == "heun")),
-            body.op("LessOrEqual", [t1, f32("prefix_end", prefix_end + TIME_TOLERANCE)]),
-        ],
-    )
+    use_heun = body.op("And", [g.const("heun_solver", np.array(card.sampler.solver == "heun")), is_prefix])
     heun = body.sub()
     v0 = ode_w.velocity(heun, obs_rep, "u_in", t0_col)
     v1 = ode_w.velocity(heun, obs_rep, heun.op("Add", ["u_in", heun.op("Mul", [v0, dt])]), t1_col)
@@ -281,10 +293,9 @@ def _transport_step(
         sde_branch.nodes.append(
             helper.make_node("Identity", [sde_w.velocity(sde_branch, obs_rep, "u_in", t0_col)], ["v_sde_step"])
         )
-        in_prefix = euler.op("Less", [t0, f32("prefix_start_bound", prefix_end - TIME_TOLERANCE)])
         euler_v = euler.op(
             "If",
-            [in_prefix],
+            [is_prefix],
             then_branch=_branch(ode_branch, "ode_euler", "v_ode_step"),
             else_branch=_branch(sde_branch, "sde_euler", "v_sde_step"),
         )
@@ -362,10 +373,11 @@ def policy_model(
 ) -> onnx.ModelProto:
     """Deterministic transport for a runtime number of steps, then Q-guided selection.
 
-    Step ``i`` of ``steps`` integrates from ``i/steps`` to ``(i+1)/steps``: a Heun step
-    when the solver is Heun and the step ends inside the ODE prefix, an Euler step
-    otherwise (the rule of ``model_format.transport_plan``); a step starting inside the
-    prefix uses v_ode, a later one v_sde (the same weights with a shared prefix).
+    ``steps`` follows ``model_format.transport_plan``'s rule (format version 2): the
+    first ``steps - L`` integrate the ODE prefix by v_ode (Heun when the solver is Heun),
+    the last L are the tail's Euler steps on its trained grid by v_sde, noise dropped (the
+    same weights with a shared prefix); ``steps == 1`` is the one-step branch. Step counts
+    the rule refuses are refused by every runtime before this graph runs.
     Candidate ``j`` of observation ``b`` starts from ``noise[b, j]``; the action with the
     largest min(q1, q2) is returned.
     """
@@ -375,8 +387,8 @@ def policy_model(
     ode_w = ActorWeights(g, fields.ode) if fields.separate else sde_w
     critic_w = CriticWeights(g, critic)
     b, n, obs_rep, u0, ones_col = _candidate_rows(g, card.obs_dim, card.act_dim)
-    dt = g.op("Div", [g.const("one_f", np.array(1.0, np.float32)), g.op("Cast", ["steps"], to=FLOAT)])
-    body = _transport_step(g, sde_w, ode_w, fields.separate, card, dt, obs_rep, ones_col)
+    n_prefix = g.op("Sub", ["steps", g.const("tail_steps", np.array(card.sampler.tail, dtype=np.int64))])
+    body = _transport_step(g, sde_w, ode_w, fields.separate, card, n_prefix, obs_rep, ones_col)
     single = _one_step(g, ode_w, sde_w, card, obs_rep, u0, ones_col)
     multi = g.sub()
     multi.nodes.append(helper.make_node("Loop", ["steps", "", u0], ["u_loop"], body=body))
@@ -400,30 +412,39 @@ def policy_model(
     )
 
 
-def load_onnx_weights(actor_path, critic_path, actor: FlowActor, critic: TwinCritic) -> None:
-    """Copy the weights of an exported ``actor.onnx`` / ``critic.onnx`` into torch modules.
+def _initializers(model: onnx.ModelProto, prefix: str) -> list[np.ndarray]:
+    return [numpy_helper.to_array(i) for i in model.graph.initializer if i.name.rsplit("_", 1)[0] == prefix]
 
-    The inverse of ``ActorWeights`` / ``CriticWeights`` (initializer names in layer order);
-    used to start benchmarks from trained values (their subnormals are what slowed long runs).
-    """
 
-    def by_prefix(model: onnx.ModelProto, prefix: str) -> list[np.ndarray]:
-        return [numpy_helper.to_array(i) for i in model.graph.initializer if i.name.rsplit("_", 1)[0] == prefix]
-
-    a_model, c_model = onnx.load(str(actor_path)), onnx.load(str(critic_path))
-    weights = by_prefix(a_model, "actor_w")
-    biases = by_prefix(a_model, "actor_b")
-    weights.append(np.concatenate(by_prefix(a_model, "actor_wv") + by_prefix(a_model, "actor_ws")))
-    biases.append(np.concatenate(by_prefix(a_model, "actor_bv") + by_prefix(a_model, "actor_bs")))
+def load_actor_weights(model: onnx.ModelProto, actor: FlowActor) -> None:
+    """Copy the weights of an exported ``actor.onnx`` (or ``prefix_actor.onnx``, which has
+    no sigma head) into ``actor``: the inverse of ``ActorWeights`` (initializers in layer
+    order)."""
+    weights, biases = _initializers(model, "actor_w"), _initializers(model, "actor_b")
+    weights.append(np.concatenate(_initializers(model, "actor_wv") + _initializers(model, "actor_ws")))
+    biases.append(np.concatenate(_initializers(model, "actor_bv") + _initializers(model, "actor_bs")))
     layers = actor.linear_layers()
-    if len(layers) != len(weights):
-        raise ValueError(f"{actor_path} has {len(weights)} layers, the actor {len(layers)}")
+    if len(layers) != len(weights) or any(layer.weight.shape != w.shape for layer, w in zip(layers, weights)):
+        raise ValueError(f"{model.graph.name}'s layers do not fit the actor's sizes")
     with torch.no_grad():
         for layer, w, b in zip(layers, weights, biases):
             layer.weight.copy_(torch.as_tensor(np.array(w)))
             layer.bias.copy_(torch.as_tensor(np.array(b)))
+
+
+def load_critic_weights(model: onnx.ModelProto, critic: TwinCritic) -> None:
+    """Copy the weights of an exported ``critic.onnx`` into ``critic``."""
+    with torch.no_grad():
         for j in range(2):
-            for param, w in zip(critic.weights, by_prefix(c_model, f"q{j + 1}_w")):
+            for param, w in zip(critic.weights, _initializers(model, f"q{j + 1}_w"), strict=True):
                 param[j].copy_(torch.as_tensor(np.array(w)))
-            for param, b in zip(critic.biases, by_prefix(c_model, f"q{j + 1}_b")):
+            for param, b in zip(critic.biases, _initializers(model, f"q{j + 1}_b"), strict=True):
                 param[j, 0].copy_(torch.as_tensor(np.array(b)))
+
+
+def load_onnx_weights(actor_path, critic_path, actor: FlowActor, critic: TwinCritic) -> None:
+    """Copy the weights of an exported ``actor.onnx`` / ``critic.onnx`` (paths) into torch
+    modules; used to start benchmarks from trained values (their subnormals are what slowed
+    long runs)."""
+    load_actor_weights(onnx.load(str(actor_path)), actor)
+    load_critic_weights(onnx.load(str(critic_path)), critic)
