@@ -20,12 +20,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from model_format.version import VERSION
 from service.batching import Batcher
 from service.core import ActingCore
 from service.drain import Drain
-from service.errors import RETRY_AFTER_S, Overloaded, ServiceError, error_body, http_status
+from service.errors import RETRY_AFTER_S, ClientGone, Overloaded, ServiceError, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
 from service.middleware import AccessGate, BodyLimit, Metrics
 from service.registry import ModelRegistry
@@ -78,6 +79,12 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _refused(_request: Request, exc: ServiceError) -> JSONResponse:
         headers = {"retry-after": str(RETRY_AFTER_S)} if isinstance(exc, Overloaded) else None
         return JSONResponse(status_code=http_status(exc), content=error_body(exc), headers=headers)
+
+    @app.exception_handler(ClientDisconnect)
+    async def _client_left(request: Request, _exc: ClientDisconnect) -> JSONResponse:
+        """A client that left while its body was arriving is recorded as one that left before
+        its work started (499, nobody reads it): not a 500 with a traceback."""
+        return await _refused(request, ClientGone("the client disconnected before its body arrived"))
 
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
-from tests.conftest import REPO, post, serve
+from tests.conftest import REPO, post, serve, server_process
 
 MODEL = "MultiGoal-v0"
 
@@ -420,3 +420,36 @@ def test_the_deployment_bounds_slow_clients_and_drops_privileges():
         assert key in compose, key
     dockerfile = (REPO / "docker" / "Dockerfile").read_text()
     assert "--timeout-keep-alive" in dockerfile and "uvicorn[standard]" in (REPO / "pyproject.toml").read_text()
+
+
+# -- A client that leaves mid-body: recorded as gone (499), never a 500 or a traceback.
+
+
+@pytest.mark.parametrize("parser", ["h11", "httptools"])
+def test_a_client_that_leaves_mid_body_is_a_499_not_a_500(model_dir, tmp_path, parser):
+    log = tmp_path / "server.log"
+    routes = ["/act", "/act/raw", f"/v2/models/{MODEL}/infer"]
+    with server_process(model_dir, parser, log=log) as (url, _proc):
+        port = int(url.rsplit(":", 1)[1])
+        for path in routes:
+            with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+                sock.sendall(
+                    b"POST %s HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                    b"Content-Length: 1000\r\n\r\n{" % path.encode()
+                )
+                time.sleep(0.1)  # the route is reading the body when the client leaves
+        deadline = time.time() + 5
+        while True:
+            metrics = httpx.get(f"{url}/metrics").text
+            gone = [line for line in metrics.splitlines() if line.startswith("trfp_requests_total") and "499" in line]
+            if len(gone) == len(routes) or time.time() > deadline:
+                break
+            time.sleep(0.05)
+    assert 'status="500"' not in metrics
+    for path in ["/act", "/act/raw", "/v2/models/{name}/infer"]:
+        assert any(f'route="{path}"' in line for line in gone), (path, gone)
+    text = log.read_text()
+    assert "Traceback" not in text and "ClientDisconnect" not in text, text[-2000:]
+    access = [line.split("trfp.access ", 1)[1] for line in text.splitlines() if "trfp.access" in line]
+    statuses = [json.loads(line)["status"] for line in access]
+    assert statuses.count(499) == len(routes), statuses
