@@ -6,6 +6,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import time
 from collections.abc import Callable
 
@@ -16,6 +17,10 @@ from service.errors import shown
 from service.metrics import observe_request
 
 ACCESS_LOG = logging.getLogger("trfp.access")
+# A client's X-Request-Id is kept only if it is 1 to 128 visible ASCII characters (no
+# space, no control or non-ASCII byte); any other is replaced by one made here, never echoed.
+REQUEST_ID_CHARS = 128
+REQUEST_ID = re.compile(rb"[\x21-\x7e]{1,%d}" % REQUEST_ID_CHARS)
 
 
 async def _reject(send, status: int, message: str) -> None:
@@ -131,10 +136,11 @@ class AccessGate:
 class Metrics:
     """Counts requests by route template and status, times them, and writes one JSON
     access-log line per request with its request id (``X-Request-Id``, taken from the
-    request or made here, and sent back); adds ``X-Trfp-Instance`` to every response, so
-    replicas behind a balancer are told apart, and ``Connection: close`` while ``closing()``
-    (a draining replica: keep-alive clients reconnect elsewhere before its port closes).
-    Outermost: 401s and 413s are counted too."""
+    request when it is 1 to 128 visible ASCII characters, else made here, and sent back);
+    adds ``X-Trfp-Instance`` to every response, so replicas behind a balancer are told
+    apart, and ``Connection: close`` while ``closing()`` (a draining replica: keep-alive
+    clients reconnect elsewhere before its port closes). Outermost: 401s and 413s are
+    counted too."""
 
     def __init__(self, app, instance: str, closing: Callable[[], bool] = lambda: False):
         self.app, self.instance, self.closing = app, (b"x-trfp-instance", instance.encode()), closing
@@ -148,7 +154,7 @@ class Metrics:
             return await self.app(scope, receive, send)
         started = time.perf_counter()
         request_id = next((v for k, v in scope.get("headers", ()) if k == b"x-request-id"), None)
-        if not request_id:  # absent or empty: made here
+        if request_id is None or REQUEST_ID.fullmatch(request_id) is None:  # absent, empty, long or odd: made here
             request_id = f"{self.id_prefix}{next(self.ids):016x}".encode()
         status = 500
 

@@ -453,3 +453,21 @@ def test_a_client_that_leaves_mid_body_is_a_499_not_a_500(model_dir, tmp_path, p
     access = [line.split("trfp.access ", 1)[1] for line in text.splitlines() if "trfp.access" in line]
     statuses = [json.loads(line)["status"] for line in access]
     assert statuses.count(499) == len(routes), statuses
+
+
+# -- X-Request-Id: a client's id is echoed and logged only if it is short and plain.
+
+
+def test_a_long_or_odd_request_id_is_replaced_not_echoed(model_dir, monkeypatch, caplog):
+    kept = "Ab0._:-~!" + "x" * 119  # 128 visible ASCII characters
+    refused = [b"a" * 129, b"a" * 100_000, b"\xff\xfe\xe9", b"a b", b"a\tb"]
+    with TestClient(_app(monkeypatch, model_dir, TRFP_API_KEY="k")) as c, caplog.at_level("INFO", "trfp.access"):
+        for path in ("/healthz", "/act", "/readyz"):  # open, refused without the key (401), open
+            assert c.get(path, headers={"x-request-id": kept}).headers["x-request-id"] == kept
+            for value in refused:
+                caplog.clear()
+                r = c.get(path, headers={"x-request-id": value})
+                made = r.headers["x-request-id"]
+                assert len(made) == 32 and int(made, 16) >= 0, (path, value[:10], made[:100])
+                logged = json.loads(caplog.records[-1].getMessage())
+                assert logged["request_id"] == made
