@@ -26,7 +26,7 @@ from model_format.version import VERSION
 from service.batching import Batcher
 from service.core import ActingCore
 from service.drain import Drain
-from service.errors import RETRY_AFTER_S, ClientGone, Overloaded, ServiceError, error_body, http_status
+from service.errors import RETRY_AFTER_S, ClientGone, Overloaded, ServiceError, clipped, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
 from service.middleware import AccessGate, BodyLimit, Metrics
 from service.registry import ModelRegistry
@@ -59,10 +59,16 @@ def load_settings() -> Settings:
         raise SystemExit(f"invalid settings: {problems}") from None
 
 
+def _loc(error: dict) -> list:
+    """The error's ``loc``, each name cut by ``clipped`` (an unknown key the client sent
+    is a name here, and could be as long as the body)."""
+    return [clipped(p) if isinstance(p, str) else p for p in error["loc"]]
+
+
 def _field(error: dict) -> str:
     if error["type"] == "json_invalid":
         return "body"
-    parts = [str(p) for p in error["loc"] if p != "body"]
+    parts = [str(p) for p in _loc(error) if p != "body"]
     return ".".join(parts) or "body"
 
 
@@ -89,9 +95,7 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
         """422 naming each offending field and what it expects."""
-        detail = [
-            {"loc": list(e["loc"]), "field": _field(e), "msg": _message(e), "type": e["type"]} for e in exc.errors()
-        ]
+        detail = [{"loc": _loc(e), "field": _field(e), "msg": _message(e), "type": e["type"]} for e in exc.errors()]
         summary = "; ".join(f"{d['field']}: {d['msg']}" for d in detail[:5])
         return JSONResponse(status_code=422, content={"error": summary, "detail": detail})
 

@@ -97,15 +97,19 @@ class ActingCore:
             raise UnknownModel(f"unknown model {shown(name)}; loaded: {loaded}")
         return name, policy
 
-    def sampler_settings(self, policy: OnnxPolicy, steps: int | None, candidates: int | None) -> tuple[int, int]:
-        """Steps and candidates of a request: the card's defaults filled in, limits checked."""
+    def sampler_settings(
+        self, policy: OnnxPolicy, steps: int | None, candidates: int | None, options: str = ""
+    ) -> tuple[int, int]:
+        """Steps and candidates of a request: the card's defaults filled in, limits checked;
+        refusals name ``{options}steps`` and ``{options}candidates``."""
         steps = steps if steps is not None else policy.card.sampler.steps
         candidates = candidates if candidates is not None else policy.card.sampler.default_candidates
         if steps > self.settings.max_steps:
-            raise OverLimit(f"steps must be at most {self.settings.max_steps}, got {steps}", "steps")
+            raise OverLimit(f"steps must be at most {self.settings.max_steps}, got {shown(steps)}", f"{options}steps")
         if candidates > self.settings.max_candidates:
             raise OverLimit(
-                f"candidates must be at most {self.settings.max_candidates}, got {candidates}", "candidates"
+                f"candidates must be at most {self.settings.max_candidates}, got {shown(candidates)}",
+                f"{options}candidates",
             )
         return steps, candidates
 
@@ -122,21 +126,25 @@ class ActingCore:
         authorization: str | None = None,
         disconnected: Callable[[], Awaitable[bool]] | None = None,
         field: str = "observations",
+        options: str = "",
     ) -> Acted:
         """One request, in order: key, model, sampler settings, observations (decoded by the
         transport's ``observations(policy)``), the work limit, then the policy through the
         batcher under the request deadline. ``disconnected`` tells whether the client has
-        gone (checked before heavy work starts); ``field`` names the observations in errors."""
+        gone (checked before heavy work starts); ``field`` names the observations in errors,
+        and ``options`` + ``steps`` (or ``candidates``) the sampler options (``parameters.``
+        in the OIP, ``query.`` for ``/act/raw``)."""
         self.authenticate(api_key, authorization)
         name, policy = self.find_model(model)
-        steps, candidates = self.sampler_settings(policy, steps, candidates)
+        steps, candidates = self.sampler_settings(policy, steps, candidates, options)
         obs = observations(policy)
         work = call_work(policy, obs.shape[0], steps, candidates, deterministic)
         if work > self.settings.max_work:
             raise OverLimit(
                 f"this request costs {work} actor evaluations (observations x candidates x evaluations per "
                 f"candidate); the limit is {self.settings.max_work} (TRFP_MAX_WORK): send fewer observations, "
-                "steps or candidates"
+                "steps or candidates",
+                (field, f"{options}steps", f"{options}candidates"),
             )
         if runs_inline(work, deterministic):
             # A small call runs on the event loop and returns at once: no disconnect check and

@@ -27,7 +27,6 @@ from protocol import SERVICE_NAME, method_path, oip
 from service.auth import is_public, key_matches
 from service.core import Acted, ActingCore
 from service.errors import (
-    SHOWN_CHARS,
     ClientGone,
     DeadlineExceeded,
     InvalidInput,
@@ -37,6 +36,7 @@ from service.errors import (
     Unauthenticated,
     UnknownModel,
     UnsupportedMediaType,
+    clipped,
     shown,
 )
 from service.metrics import REQUESTS, observe_request
@@ -74,7 +74,7 @@ def grpc_status(exc: ServiceError) -> grpc.StatusCode:
 
 def refusal(exc: ServiceError) -> str:
     """The status details of a refusal: the field at fault, then what is wrong."""
-    return exc.message if exc.field is None else f"{exc.field}: {exc.message}"
+    return exc.located()
 
 
 def metadata_key(metadata) -> tuple[str | None, str | None]:
@@ -91,7 +91,7 @@ def sampler_parameters(parameters) -> dict:
         kind = PARAMETERS.get(name)
         if kind is None:
             message = f"unknown parameter {shown(name)}; trfp reads {', '.join(PARAMETERS)}"
-            raise InvalidInput(message, f"parameters.{name[:SHOWN_CHARS]}")
+            raise InvalidInput(message, f"parameters.{clipped(name)}")
         given = param.WhichOneof("parameter_choice")
         if kind == "bool":
             if given != "bool_param":
@@ -246,6 +246,7 @@ class InferenceServicer:
             authorization=authorization,
             disconnected=gone,
             field="inputs.0.data",
+            options="parameters.",
             **params,
         )
         reply = self.templates.reply(done, outputs)
@@ -260,7 +261,7 @@ class InferenceServicer:
     @staticmethod
     def _check_version(name: str, version: str, field: str) -> None:
         if version not in ("", MODEL_VERSION):
-            raise UnknownModel(f"model {name} has only version {MODEL_VERSION}, got {shown(version)}", field)
+            raise UnknownModel(f"model {shown(name)} has only version {MODEL_VERSION}, got {shown(version)}", field)
 
 
 class Undecodable:

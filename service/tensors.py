@@ -55,7 +55,8 @@ def flat_numbers(data: list, shape: Sequence[int], limit: int) -> list[float]:
     rows, width = (shape[0], shape[1]) if len(shape) == 2 else (None, None)
     if rows is None or len(data) != rows:
         raise InvalidInput(
-            f"nested data must be one list per row of the shape {list(shape)}, got {len(data)} entries", f"{FIELD}.data"
+            f"nested data must be one list per row of the shape {shown(list(shape))}, got {len(data)} entries",
+            f"{FIELD}.data",
         )
     out: list[float] = []
     for i, row in enumerate(data):
@@ -92,16 +93,20 @@ def tensor_observations(
     shape = list(shape)
     if len(shape) not in (1, 2) or min(shape) < 0 or max(shape) > MAX_SHAPE_ENTRY:
         raise InvalidInput(
-            f"shape {shape} must be [B, obs_dim] or [obs_dim], each entry 0..{MAX_SHAPE_ENTRY}", f"{FIELD}.shape"
+            f"shape {shown(shape)} must be [B, obs_dim] or [obs_dim], each entry 0..{MAX_SHAPE_ENTRY}",
+            f"{FIELD}.shape",
         )
     size = math.prod(shape)
     limit = settings.max_batch * policy.card.obs_dim
     if size > limit:
-        raise OverLimit(f"shape {shape} holds {size} values; a request carries at most {limit}", f"{FIELD}.shape")
+        raise OverLimit(
+            f"shape {shown(shape)} holds {size} values; a request carries at most {limit}", f"{FIELD}.shape"
+        )
     if binary is not None:
         if len(binary) != size * dtype.itemsize:
             raise InvalidInput(
-                f"shape {shape} of {datatype} needs {size * dtype.itemsize} bytes, got {len(binary)}", binary_field
+                f"shape {shown(shape)} of {datatype} needs {size * dtype.itemsize} bytes, got {len(binary)}",
+                binary_field,
             )
         values = np.frombuffer(binary, dtype=dtype)
     elif typed is not None:
@@ -111,7 +116,7 @@ def tensor_observations(
     else:
         raise InvalidInput("give the tensor's data, or its bytes with parameters.binary_data_size", f"{FIELD}.data")
     if values.size != size:
-        message = f"shape {shape} holds {size} values: it does not match the data ({values.size} values)"
+        message = f"shape {shown(shape)} holds {size} values: it does not match the data ({values.size} values)"
         raise InvalidInput(message, f"{FIELD}.shape")
     width = shape[-1]
     if width == 0 or size == 0:

@@ -133,6 +133,9 @@ BAD = [
     # A client's string echoed whole would overflow gRPC's 16 KB metadata limit.
     (_with(model_name="x" * 20_000), "NOT_FOUND", "unknown model '" + "x" * 64 + "'..."),
     (_with(model_version="v" * 20_000), "NOT_FOUND", "got '" + "v" * 64 + "'..."),
+    (_with(model_name="m" * 20_000, model_version="2"), "NOT_FOUND", "model_version: model '" + "m" * 64 + "'..."),
+    (_with(tensor={"shape": [1] * 20_000}), "INVALID_ARGUMENT", "inputs.0.shape: shape [1, 1,"),
+    (_with(tensor={"shape": [1] * 2_000}), "INVALID_ARGUMENT", "inputs.0.shape: shape [1, 1,"),
     (_with(tensor={"name": "obs"}), "INVALID_ARGUMENT", "inputs.0.name"),
     (_with(tensor={"datatype": "INT32"}), "INVALID_ARGUMENT", "FP32 or FP64"),
     (_with(tensor={"shape": [3, 3]}), "INVALID_ARGUMENT", "needs 36 bytes"),
@@ -154,8 +157,8 @@ BAD = [
     (_with(param=("steps", "string_param", "4")), "INVALID_ARGUMENT", "int64_param"),
     (_with(param=("seed", "int64_param", -1)), "INVALID_ARGUMENT", "parameters.seed"),
     (_with(param=("deterministic", "int64_param", 1)), "INVALID_ARGUMENT", "bool_param"),
-    (_with(param=("steps", "int64_param", 33)), "RESOURCE_EXHAUSTED", "steps must be at most 32"),
-    (_with(param=("candidates", "int64_param", 65)), "RESOURCE_EXHAUSTED", "candidates"),
+    (_with(param=("steps", "int64_param", 33)), "RESOURCE_EXHAUSTED", "parameters.steps: steps must be at most 32"),
+    (_with(param=("candidates", "int64_param", 65)), "RESOURCE_EXHAUSTED", "parameters.candidates: candidates"),
     (_with(tensor={"shape": [1025, 2]}, raw=[b"\0" * 8200]), "RESOURCE_EXHAUSTED", "at most"),
 ]
 
@@ -166,6 +169,7 @@ def test_bad_requests_get_a_clear_status_and_the_server_stays_up(servers, bad, c
     with pytest.raises(grpc.RpcError) as caught:
         call(target, "ModelInfer", bad(infer_request()))
     assert caught.value.code().name == code and words in caught.value.details(), caught.value.details()
+    assert len(caught.value.details()) < 500  # client input is quoted cut
     assert call(target, "ServerLive", oip.ServerLiveRequest()).live
 
 

@@ -471,3 +471,37 @@ def test_a_long_or_odd_request_id_is_replaced_not_echoed(model_dir, monkeypatch,
                 assert len(made) == 32 and int(made, 16) >= 0, (path, value[:10], made[:100])
                 logged = json.loads(caplog.records[-1].getMessage())
                 assert logged["request_id"] == made
+
+
+# -- Messages that quote client input are bounded, and name the field as the client sent it.
+
+
+def test_refusals_quote_client_input_cut_and_name_the_field_as_sent(model_dir, monkeypatch):
+    huge = int("9" * 4300)  # the most digits pydantic reads
+    obs = np.zeros((1, 2), "<f4").tobytes()
+    with TestClient(_app(monkeypatch, model_dir, TRFP_MAX_WORK="1000")) as c:
+        for name in ("steps", "candidates"):
+            r = post(c, observation=[0.0, 0.0], **{name: huge})
+            assert r.status_code == 422 and len(r.content) < 600, r.text[:200]
+            assert r.json()["detail"][0]["field"] == name and "..." in r.json()["error"]
+            r = c.post(
+                f"/act/raw?{name}={'9' * 4000}", content=obs, headers={"content-type": "application/octet-stream"}
+            )
+            assert r.status_code == 422 and len(r.content) < 600, r.text[:200]
+            detail = r.json()["detail"][0]
+            assert detail["field"] == f"query.{name}" and detail["loc"] == ["query", name], detail
+            tensor = {"name": "observation", "shape": [1, 2], "datatype": "FP32", "data": [0, 0]}
+            r = c.post(f"/v2/models/{MODEL}/infer", json={"inputs": [tensor], "parameters": {name: huge}})
+            assert r.status_code == 422 and len(r.content) < 600, r.text[:200]
+            assert r.json()["detail"][0]["field"] == f"parameters.{name}", r.json()
+        # The work limit names the fields it counts.
+        r = post(c, observations=[[0.0, 0.0]] * 100, steps=4, candidates=4)
+        assert [d["field"] for d in r.json()["detail"]] == ["observations", "steps", "candidates"], r.json()
+        assert r.json()["error"].startswith("observations, steps, candidates: this request costs 2800")
+        r = c.post(
+            "/act/raw?steps=4&candidates=4", content=obs * 100, headers={"content-type": "application/octet-stream"}
+        )
+        assert [d["loc"] for d in r.json()["detail"]] == [["body", "body"], ["query", "steps"], ["query", "candidates"]]
+        # An unknown key as long as the body is named cut, not echoed whole.
+        r = post(c, observation=[0.0, 0.0], **{"k" * 100_000: 1})
+        assert r.status_code == 422 and len(r.content) < 1000 and "kkk..." in r.json()["error"], r.text[:200]

@@ -256,6 +256,7 @@ async def answer_raw(
         authorization=request.headers.get("authorization"),
         disconnected=request.is_disconnected,
         field="body",
+        options="query.",
     )
     result = done.result
     payload = result.actions.astype("<f4", copy=False).tobytes() + result.q_values.astype("<f4", copy=False).tobytes()

@@ -229,6 +229,7 @@ async def infer(request: Request, core: Core, name: str) -> Response:
         authorization=request.headers.get("authorization"),
         disconnected=request.is_disconnected,
         field="inputs.0.data",
+        options="parameters.",
     )
     reply, binary_out = infer_reply(body, done)
     if not binary_out:
