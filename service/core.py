@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from model_format.runtime import Actions, OnnxPolicy
-from service.auth import key_matches
+from service.auth import Credentials, key_refusal
 from service.batching import Batcher, call_work, run_policy, runs_inline
 from service.errors import (
     RETRY_AFTER_S,
@@ -70,19 +70,22 @@ class ActingCore:
             return "no model is loaded"
         return None
 
-    def authenticate(self, api_key: str | None, authorization: str | None = None) -> None:
-        """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time.
+    def authenticate(self, given: Credentials) -> None:
+        """Refuse unless the configured key is given (X-API-Key, or Bearer), once; constant-time.
 
         Over HTTP the ASGI gate has checked it already, before the body was read; the core
-        checks again so that every transport (gRPC too) gets the same rule.
+        checks again, from the same ``service.auth.credentials``, so that every transport
+        (gRPC too) gets the same rule.
         """
-        if not self.key_given(api_key, authorization):
-            raise Unauthenticated("missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+        expected = self.settings.api_key
+        refused = None if expected is None else key_refusal(expected.get_secret_value(), given)
+        if refused is not None:
+            raise Unauthenticated(refused)
 
-    def key_given(self, api_key: str | None, authorization: str | None = None) -> bool:
+    def key_given(self, given: Credentials) -> bool:
         """Whether the request carries the configured key, or none is configured."""
         expected = self.settings.api_key
-        return expected is None or key_matches(expected.get_secret_value(), api_key, authorization)
+        return expected is None or key_refusal(expected.get_secret_value(), given) is None
 
     def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
         """The named (or default) model; refused naming the loaded ones otherwise."""
@@ -122,8 +125,7 @@ class ActingCore:
         deterministic: bool,
         seed: int | None,
         observations: Callable[[OnnxPolicy], np.ndarray],
-        api_key: str | None = None,
-        authorization: str | None = None,
+        credentials: Credentials = Credentials(),
         disconnected: Callable[[], Awaitable[bool]] | None = None,
         field: str = "observations",
         options: str = "",
@@ -134,7 +136,7 @@ class ActingCore:
         gone (checked before heavy work starts); ``field`` names the observations in errors,
         and ``options`` + ``steps`` (or ``candidates``) the sampler options (``parameters.``
         in the OIP, ``query.`` for ``/act/raw``)."""
-        self.authenticate(api_key, authorization)
+        self.authenticate(credentials)
         name, policy = self.find_model(model)
         steps, candidates = self.sampler_settings(policy, steps, candidates, options)
         obs = observations(policy)

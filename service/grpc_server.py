@@ -24,7 +24,7 @@ import grpc
 
 from model_format.version import VERSION
 from protocol import SERVICE_NAME, method_path, oip
-from service.auth import is_public, key_matches
+from service.auth import Credentials, credentials, is_public, key_refusal
 from service.core import Acted, ActingCore
 from service.errors import (
     ClientGone,
@@ -77,10 +77,9 @@ def refusal(exc: ServiceError) -> str:
     return exc.located()
 
 
-def metadata_key(metadata) -> tuple[str | None, str | None]:
-    """``x-api-key`` and ``authorization`` of a call's metadata pairs."""
-    found = {key: value for key, value in metadata or () if key in ("x-api-key", "authorization")}
-    return found.get("x-api-key"), found.get("authorization")
+def metadata_key(metadata) -> Credentials:
+    """``x-api-key`` and ``authorization`` of a call's metadata pairs, read as HTTP reads the headers."""
+    return credentials(metadata or ())
 
 
 def sampler_parameters(parameters) -> dict:
@@ -232,9 +231,9 @@ class InferenceServicer:
         params = sampler_parameters(request.parameters)
         outputs = requested_outputs(request)
         # Without a key nothing reads the metadata: no tuple of it made per call.
-        api_key = authorization = None
+        given = Credentials()
         if self.core.settings.api_key is not None:
-            api_key, authorization = metadata_key(context.invocation_metadata())
+            given = metadata_key(context.invocation_metadata())
 
         async def gone() -> bool:
             return context.cancelled()
@@ -242,8 +241,7 @@ class InferenceServicer:
         done = await self.core.act(
             model=request.model_name or None,
             observations=input_observations(self.core, request),
-            api_key=api_key,
-            authorization=authorization,
+            credentials=given,
             disconnected=gone,
             field="inputs.0.data",
             options="parameters.",
@@ -325,16 +323,14 @@ class KeyGate(grpc.aio.ServerInterceptor):
         method = details.method.rsplit("/", 1)[-1]
         if self.api_key is None or method in HEALTH_METHODS or is_public(details.method, self.public_paths):
             return await continuation(details)
-        if key_matches(self.api_key, *metadata_key(details.invocation_metadata)):
+        refused = key_refusal(self.api_key, metadata_key(details.invocation_metadata))
+        if refused is None:
             return await continuation(details)
         route = details.method if details.method in KNOWN_PATHS else UNMATCHED_ROUTE
         REQUESTS.labels(route, grpc.StatusCode.UNAUTHENTICATED.name).inc()
 
         async def refuse(_request: bytes, context: grpc.aio.ServicerContext):
-            await context.abort(
-                grpc.StatusCode.UNAUTHENTICATED,
-                "missing or wrong API key (send x-api-key or authorization: Bearer metadata)",
-            )
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, refused)
 
         return grpc.unary_unary_rpc_method_handler(refuse)  # no deserializer: the bytes stay unread
 

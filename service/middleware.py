@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 from starlette.exceptions import HTTPException
 
-from service.auth import is_public, key_matches
+from service.auth import credentials, is_public, key_refusal
 from service.errors import shown
 from service.metrics import observe_request
 
@@ -106,18 +106,18 @@ class AccessGate:
         checks_origin = scope["method"] not in SAFE_METHODS
         if not (checks_key or checks_origin):
             return await self.app(scope, receive, send)
-        api_key = authorization = origin = host = None
-        for name, value in scope.get("headers", []):
-            if name == b"x-api-key":
-                api_key = value.decode("latin-1")
-            elif name == b"authorization":
-                authorization = value.decode("latin-1")
-            elif name == b"origin":
-                origin = value.decode("latin-1")
-            elif name == b"host":
-                host = value.decode("latin-1")
-        if checks_key and not key_matches(self.api_key, api_key, authorization):
-            return await _reject(send, 401, "missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+        headers = scope.get("headers", [])
+        if checks_key:
+            refused = key_refusal(self.api_key, credentials(headers))
+            if refused is not None:
+                return await _reject(send, 401, refused)
+        origin = host = None
+        if checks_origin:
+            for name, value in headers:
+                if name == b"origin":
+                    origin = value.decode("latin-1")
+                elif name == b"host":
+                    host = value.decode("latin-1")
         if (
             checks_origin
             and origin is not None

@@ -221,7 +221,13 @@ def test_the_key_is_checked_before_the_message_is_read(model_dir):
             ("ModelMetadata", oip.ModelMetadataRequest(name=MODEL)),
             ("ModelInfer", infer_request()),
         ):
-            for metadata in (None, (("x-api-key", "wrong"),), (("authorization", "Bearer wrong"),)):
+            for metadata in (
+                None,
+                (("x-api-key", "wrong"),),
+                (("authorization", "Bearer wrong"),),
+                (("x-api-key", "wrong"), ("x-api-key", "sekret")),  # sent twice: refused, whichever comes first
+                (("x-api-key", "sekret"), ("x-api-key", "wrong")),
+            ):
                 with pytest.raises(grpc.RpcError) as caught:
                     call(target, method, request, metadata=metadata)
                 assert caught.value.code() == grpc.StatusCode.UNAUTHENTICATED and "API key" in caught.value.details()

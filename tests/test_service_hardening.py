@@ -505,3 +505,35 @@ def test_refusals_quote_client_input_cut_and_name_the_field_as_sent(model_dir, m
         # An unknown key as long as the body is named cut, not echoed whole.
         r = post(c, observation=[0.0, 0.0], **{"k" * 100_000: 1})
         assert r.status_code == 422 and len(r.content) < 1000 and "kkk..." in r.json()["error"], r.text[:200]
+
+
+# -- A key header sent twice: refused at the gate, before the body is read, whichever comes first.
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [
+        [(b"x-api-key", b"wrong"), (b"x-api-key", b"k")],
+        [(b"x-api-key", b"k"), (b"x-api-key", b"wrong")],
+        [(b"x-api-key", b"k"), (b"x-api-key", b"k")],
+        [(b"authorization", b"Bearer wrong"), (b"authorization", b"Bearer k")],
+    ],
+)
+def test_a_repeated_key_header_is_refused_before_the_body_is_read(model_dir, monkeypatch, keys):
+    app = _app(monkeypatch, model_dir, TRFP_API_KEY="k")
+    reads, sent = [], []
+
+    async def receive():
+        reads.append(1)
+        return {"type": "http.request", "body": json.dumps({"observation": [0.0, 0.0]}).encode(), "more_body": False}
+
+    async def send(message):
+        sent.append(message)
+
+    headers = [(b"content-type", b"application/json"), (b"content-length", b"27"), *keys]
+    asyncio.run(app(_http_scope(app, "/act", headers), receive, send))
+    assert sent[0]["status"] == 401 and reads == [], sent
+    assert b"more than one" in sent[1]["body"]
+    with TestClient(app) as c:  # the open /readyz reads the key the same way: the count only
+        ready = c.get("/readyz", headers=[(k.decode(), v.decode()) for k, v in keys]).json()
+        assert "models" not in ready and ready["loaded"] == 1

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from service.auth import Credentials, credentials
 from service.core import ActingCore
 from service.errors import UnsupportedMediaType, shown
 
@@ -17,6 +18,11 @@ async def acting_core(request: Request) -> ActingCore:
 
 
 Core = Annotated[ActingCore, Depends(acting_core)]
+
+
+def request_credentials(request: Request) -> Credentials:
+    """The key headers of a request, read as the ASGI gate reads them."""
+    return credentials(request.scope["headers"])
 
 
 def media_type(request: Request) -> str | None:

@@ -22,7 +22,7 @@ from pydantic import BaseModel, Field, ValidationError
 from model_format.runtime import OnnxPolicy
 from service.core import Acted, ActingCore, check_batch_size, check_width
 from service.errors import InvalidInput, UnsupportedMediaType, shown
-from service.routes import Core, require_json_or_none
+from service.routes import Core, request_credentials, require_json_or_none
 from service.schemas import ActRequest, ActResponse, ErrorBody, inline_refs
 from service.settings import Settings
 
@@ -164,8 +164,7 @@ async def act(request: Request) -> Response:
         deterministic=body.deterministic,
         seed=body.seed,
         observations=lambda policy: observation_batch(policy, core.settings, rows, field, single),
-        api_key=request.headers.get("x-api-key"),
-        authorization=request.headers.get("authorization"),
+        credentials=request_credentials(request),
         disconnected=request.is_disconnected,
         field=field,
     )
@@ -252,8 +251,7 @@ async def answer_raw(
         deterministic=deterministic,
         seed=seed,
         observations=decode,
-        api_key=request.headers.get("x-api-key"),
-        authorization=request.headers.get("authorization"),
+        credentials=request_credentials(request),
         disconnected=request.is_disconnected,
         field="body",
         options="query.",

@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.metrics import REGISTRY
+from service.routes import request_credentials
 from service.schemas import ErrorBody
 
 router = APIRouter(tags=["health"])
@@ -30,7 +31,7 @@ def readyz(request: Request):
         return JSONResponse(status_code=503, content={"error": reason, "detail": []})
     models = core.registry.models
     answer = {"status": "ready", "loaded": len(models)}
-    if core.key_given(request.headers.get("x-api-key"), request.headers.get("authorization")):
+    if core.key_given(request_credentials(request)):
         answer["models"] = sorted(models)
     return answer
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from service.routes import Core, require_json_or_none
+from service.routes import Core, request_credentials, require_json_or_none
 from service.schemas import ErrorBody, ModelList
 
 router = APIRouter(tags=["models"])
@@ -29,7 +29,7 @@ def list_models(request: Request, core: Core) -> ModelList:
 def reload_models(request: Request, core: Core) -> ModelList:
     """Rescan the model dir without a restart: new and replaced folders are loaded; a
     folder that fails to load is refused and its previous version, if any, keeps serving."""
-    core.authenticate(request.headers.get("x-api-key"), request.headers.get("authorization"))
+    core.authenticate(request_credentials(request))
     require_json_or_none(request)
     core.registry.load_all()
     return list_models(request, core)

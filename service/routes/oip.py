@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Valida
 
 from model_format.version import VERSION
 from service.errors import InvalidInput, shown
-from service.routes import Core, require_media_type
+from service.routes import Core, request_credentials, require_media_type
 from service.schemas import ErrorBody, inline_refs
 from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
 
@@ -225,8 +225,7 @@ async def infer(request: Request, core: Core, name: str) -> Response:
             data=tensor.data,
             binary=binary,
         ),
-        api_key=request.headers.get("x-api-key"),
-        authorization=request.headers.get("authorization"),
+        credentials=request_credentials(request),
         disconnected=request.is_disconnected,
         field="inputs.0.data",
         options="parameters.",
