@@ -40,7 +40,14 @@ from service.errors import (
     shown,
 )
 from service.metrics import REQUESTS, observe_request
-from service.tensors import MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
+from service.tensors import (
+    MAX_ID_CHARS,
+    MODEL_VERSION,
+    OUTPUT_NAMES,
+    PLATFORM,
+    tensor_metadata,
+    tensor_observations,
+)
 
 log = logging.getLogger("trfp.service")
 
@@ -228,6 +235,8 @@ class InferenceServicer:
         """Actions (and critic scores) for the observations of the one input tensor; an empty
         ``model_name`` is the default model, as in ``/act``."""
         self._check_version(request.model_name, request.model_version, "model_version")
+        if len(request.id) > MAX_ID_CHARS:  # echoed in the reply: refused before any work, as over HTTP
+            raise InvalidInput(f"must be at most {MAX_ID_CHARS} characters, got {len(request.id)}", "id")
         params = sampler_parameters(request.parameters)
         outputs = requested_outputs(request)
         # Without a key nothing reads the metadata: no tuple of it made per call.

@@ -32,6 +32,8 @@ TYPED = {"FP32": np.dtype(np.float32), "FP64": np.dtype(np.float64)}
 MAX_SHAPE_ENTRY = 1 << 20
 FP32_MAX = float(np.finfo(np.float32).max)
 FIELD = "inputs.0"
+# The longest request ``id`` either transport takes (it is echoed in the reply).
+MAX_ID_CHARS = 256
 
 
 def _number(value) -> float:

@@ -89,6 +89,13 @@ def test_raw_and_typed_contents_in_fp32_and_fp64_give_the_same_actions(servers, 
     assert [o.name for o in reply.outputs] == ["action", "q_value"] and list(reply.outputs[0].shape) == [3, 2]
 
 
+def test_an_id_of_256_characters_is_echoed(servers):
+    _, target, _ = servers
+    request = infer_request()
+    request.id = "i" * 256  # the HTTP route's limit too
+    assert call(target, "ModelInfer", request).id == "i" * 256
+
+
 def test_one_observation_and_the_default_model(servers):
     _, target, _ = servers
     request = infer_request(OBS[0])
@@ -136,6 +143,7 @@ BAD = [
     (_with(model_name="m" * 20_000, model_version="2"), "NOT_FOUND", "model_version: model '" + "m" * 64 + "'..."),
     (_with(tensor={"shape": [1] * 20_000}), "INVALID_ARGUMENT", "inputs.0.shape: shape [1, 1,"),
     (_with(tensor={"shape": [1] * 2_000}), "INVALID_ARGUMENT", "inputs.0.shape: shape [1, 1,"),
+    (_with(id="i" * 257), "INVALID_ARGUMENT", "id: must be at most 256 characters, got 257"),
     (_with(tensor={"name": "obs"}), "INVALID_ARGUMENT", "inputs.0.name"),
     (_with(tensor={"datatype": "INT32"}), "INVALID_ARGUMENT", "FP32 or FP64"),
     (_with(tensor={"shape": [3, 3]}), "INVALID_ARGUMENT", "needs 36 bytes"),

@@ -28,7 +28,7 @@ from model_format.version import VERSION
 from service.errors import InvalidInput, shown
 from service.routes import Core, request_credentials, require_media_type
 from service.schemas import ErrorBody, inline_refs
-from service.tensors import MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
+from service.tensors import MAX_ID_CHARS, MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
 
 
 class InferParameters(BaseModel):
@@ -71,7 +71,7 @@ class RequestedOutput(BaseModel):
 class InferRequest(BaseModel):
     """``POST /v2/models/{name}/infer``."""
 
-    id: str | None = Field(None, max_length=256)
+    id: str | None = Field(None, max_length=MAX_ID_CHARS)
     inputs: list[InferInput] = Field(min_length=1, max_length=1)
     parameters: InferParameters = InferParameters()
     outputs: list[RequestedOutput] | None = Field(None, max_length=2)
