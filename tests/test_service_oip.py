@@ -154,3 +154,18 @@ def test_server_metadata_and_openapi_report_the_installed_version(client):
     expected = version("trfp")
     assert client.get("/v2").json()["version"] == expected
     assert client.get("/openapi.json").json()["info"]["version"] == expected
+
+
+def test_repeated_outputs_and_unknown_fields_are_refused_by_name(client):
+    tensor = {"name": "observation", "shape": [1, 2], "datatype": "FP32", "data": [0.0, 0.0]}
+    cases = [
+        ({"outputs": [{"name": "action"}, {"name": "action"}]}, "outputs.1.name", "each once"),  # as over gRPC
+        ({"outputs": [{"name": "q_value"}, {"name": "action"}, {"name": "q_value"}]}, "outputs", ""),
+        ({"paramters": {"steps": 1}}, "paramters", "Extra inputs"),
+        ({"inputs": [tensor | {"contents": {"fp32_contents": [0.0, 0.0]}}]}, "inputs.0.contents", "Extra inputs"),
+    ]
+    for extra, field, words in cases:
+        r = client.post(f"/v2/models/{MODEL}/infer", json={"inputs": [tensor]} | extra)
+        assert r.status_code == 422 and r.json()["detail"][0]["field"] == field and words in r.json()["error"], r.text
+    ok = client.post(f"/v2/models/{MODEL}/infer", json={"inputs": [tensor], "outputs": [{"name": "q_value"}]})
+    assert ok.status_code == 200 and [o["name"] for o in ok.json()["outputs"]] == ["q_value"]

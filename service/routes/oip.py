@@ -28,7 +28,7 @@ from model_format.version import VERSION
 from service.errors import InvalidInput, shown
 from service.routes import Core, request_credentials, require_media_type
 from service.schemas import ErrorBody, inline_refs
-from service.tensors import MAX_ID_CHARS, MODEL_VERSION, PLATFORM, tensor_metadata, tensor_observations
+from service.tensors import MAX_ID_CHARS, MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
 
 
 class InferParameters(BaseModel):
@@ -51,8 +51,10 @@ class TensorParameters(BaseModel):
 
 
 class InferInput(BaseModel):
-    """One input tensor; ``data`` is flat (row-major) or nested, or the bytes are binary."""
+    """One input tensor; ``data`` is flat (row-major) or nested, or the bytes are binary.
+    Only the protocol's fields (``name``, ``shape``, ``datatype``, ``parameters``, ``data``)."""
 
+    model_config = ConfigDict(extra="forbid")
     name: str
     shape: list[StrictInt] = Field(max_length=8)
     datatype: Literal["FP32", "FP64"]
@@ -69,8 +71,10 @@ class RequestedOutput(BaseModel):
 
 
 class InferRequest(BaseModel):
-    """``POST /v2/models/{name}/infer``."""
+    """``POST /v2/models/{name}/infer``: only the protocol's fields (``id``, ``parameters``,
+    ``inputs``, ``outputs``); a misspelt one is refused by name, not ignored."""
 
+    model_config = ConfigDict(extra="forbid")
     id: str | None = Field(None, max_length=MAX_ID_CHARS)
     inputs: list[InferInput] = Field(min_length=1, max_length=1)
     parameters: InferParameters = InferParameters()
@@ -148,6 +152,13 @@ def parse_infer_request(raw: bytes, header_length: str | None) -> tuple[InferReq
         request = InferRequest.model_validate_json(raw)
     except ValidationError as exc:
         raise RequestValidationError([e | {"loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+    named: list[str] = []
+    for i, out in enumerate(request.outputs or ()):
+        if out.name in named:  # as gRPC refuses it
+            raise InvalidInput(
+                f"outputs are {' and '.join(OUTPUT_NAMES)}, each once; got {shown(out.name)}", f"outputs.{i}.name"
+            )
+        named.append(out.name)
     size = request.inputs[0].parameters.binary_data_size
     if size is None and binary:
         raise InvalidInput("binary bytes follow the JSON but the input has no binary_data_size", "inputs.0.parameters")
