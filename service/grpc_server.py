@@ -321,14 +321,16 @@ def _observed(method: str, handler: Callable[..., Awaitable], instance: str) -> 
 
 
 class KeyGate(grpc.aio.ServerInterceptor):
-    """With a key set, every RPC but the health ones needs it, checked before the request
-    message is parsed: a call without the key costs nothing."""
+    """With a key set, every RPC but the health ones needs it, checked from the call's
+    metadata alone, before its request message arrives: a call without the key is refused
+    at once and holds no slot of ``MAX_CONCURRENT_RPCS`` (a client that never sends its
+    message cannot crowd out the open health RPCs)."""
 
     def __init__(self, api_key: str | None, public_paths: list[str]):
         self.api_key, self.public_paths = api_key, public_paths
 
     async def intercept_service(self, continuation, details: grpc.HandlerCallDetails):
-        """Pass the call on, or answer UNAUTHENTICATED without reading its message."""
+        """Pass the call on, or answer UNAUTHENTICATED without waiting for its message."""
         method = details.method.rsplit("/", 1)[-1]
         if self.api_key is None or method in HEALTH_METHODS or is_public(details.method, self.public_paths):
             return await continuation(details)
@@ -338,10 +340,12 @@ class KeyGate(grpc.aio.ServerInterceptor):
         route = details.method if details.method in KNOWN_PATHS else UNMATCHED_ROUTE
         REQUESTS.labels(route, grpc.StatusCode.UNAUTHENTICATED.name).inc()
 
-        async def refuse(_request: bytes, context: grpc.aio.ServicerContext):
+        async def refuse(_requests, context: grpc.aio.ServicerContext):
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, refused)
 
-        return grpc.unary_unary_rpc_method_handler(refuse)  # no deserializer: the bytes stay unread
+        # A stream-unary handler starts as soon as the call does (a unary-unary one would
+        # first wait for the whole message); no deserializer: any bytes that came stay unread.
+        return grpc.stream_unary_rpc_method_handler(refuse)
 
 
 def service_handler(core: ActingCore) -> grpc.GenericRpcHandler:

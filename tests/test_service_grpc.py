@@ -310,3 +310,34 @@ def test_every_domain_error_has_an_http_and_a_grpc_status():
     for kind in kinds:
         error = kind("x")
         assert 400 <= http_status(error) < 600 and grpc_status(error) != grpc.StatusCode.OK, kind
+
+
+def test_a_call_without_the_key_is_refused_before_its_message_arrives(model_dir):
+    import threading
+
+    port = free_port()
+    target = f"127.0.0.1:{port}"
+    stop = threading.Event()
+
+    def silent():  # a client that opens the call and never sends its message
+        stop.wait()
+        return
+        yield
+
+    with serve(model_dir, TRFP_GRPC_PORT=str(port), TRFP_API_KEY="sekret"):
+        channels = [grpc.insecure_channel(target) for _ in range(6)]
+        try:
+            calls = [
+                channels[i % 6]
+                .stream_unary(method_path("ModelInfer"))
+                .future(silent(), metadata=(("x-api-key", "wrong"),), timeout=20)
+                for i in range(520)  # more than the server's 512 concurrent RPCs
+            ]
+            codes = {call.exception(timeout=10).code() for call in calls}
+            assert codes == {grpc.StatusCode.UNAUTHENTICATED}  # each refused with its message still unsent
+            assert call(target, "ServerLive", oip.ServerLiveRequest(), timeout=5).live
+            assert call(target, "ServerReady", oip.ServerReadyRequest(), timeout=5).ready
+        finally:
+            stop.set()
+            for channel in channels:
+                channel.close()
