@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -28,6 +27,7 @@ from service.core import ActingCore
 from service.drain import Drain
 from service.errors import RETRY_AFTER_S, ClientGone, Overloaded, ServiceError, clipped, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
+from service.limits import body_limit, cached_body_limit
 from service.middleware import AccessGate, BodyLimit, Metrics
 from service.registry import ModelRegistry
 from service.routes import act, health, models, oip
@@ -106,36 +106,6 @@ def install_error_handlers(app: FastAPI) -> None:
         )
 
 
-# Bytes of one observation value as JSON at most ("-1.2345678901234567e-308," is 25).
-JSON_BYTES_PER_VALUE = 32
-BODY_OVERHEAD_BYTES = 64 * 1024
-
-
-def body_limit(settings: Settings, registry: ModelRegistry | None) -> int:
-    """TRFP_MAX_BODY_BYTES, else the largest valid request of the loaded models: max_batch
-    observations of the widest model as JSON, plus room for the other fields."""
-    if settings.max_body_bytes is not None:
-        return settings.max_body_bytes
-    widest = max((p.card.obs_dim for p in registry.models.values()), default=1) if registry else 1
-    return settings.max_batch * widest * JSON_BYTES_PER_VALUE + BODY_OVERHEAD_BYTES
-
-
-def cached_body_limit(settings: Settings, core: Callable[[], ActingCore | None]) -> Callable[[], int]:
-    """``body_limit`` for the models loaded now, computed again only when a reload swaps the
-    registry's dict of models (it scans every model: ~10 us a request otherwise)."""
-    cached: list = [object(), 0]  # [the models dict the limit was computed for, the limit]
-
-    def limit() -> int:
-        acting = core()
-        registry = acting.registry if acting is not None else None
-        models = registry.models if registry is not None else None
-        if models is not cached[0]:
-            cached[:] = [models, body_limit(settings, registry)]
-        return cached[1]
-
-    return limit
-
-
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service app; ``settings`` default to the ``TRFP_*`` environment."""
     settings = settings or load_settings()
@@ -162,7 +132,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.core = core = ActingCore(settings, registry, batcher)
         grpc_server = None
         if settings.grpc_port is not None:
-            limit = body_limit(settings, registry)
+            # Fixed for the server's life: TRFP_MAX_BODY_BYTES, else the default for the
+            # models loaded now (a reload that adds a wider model is warned about).
+            app.state.grpc_message_limit = limit = body_limit(settings, registry)
             grpc_server = await start_grpc_server(core, settings.grpc_host, settings.grpc_port, limit)
         drain = Drain(core, settings.drain_delay_s, settings.drain_timeout_s, grpc_server)
         drain.install()  # SIGTERM: readiness fails, then the ports close, then in-flight work finishes

@@ -393,5 +393,10 @@ async def start_grpc_server(core: ActingCore, host: str, port: int, max_message_
     except RuntimeError as exc:
         raise SystemExit(f"TRFP_GRPC_PORT: cannot listen on {host}:{port} ({exc})") from None
     await server.start()
-    log.info("gRPC (Open Inference Protocol v2) on %s:%d", host, port)
+    log.info(
+        "gRPC (Open Inference Protocol v2) on %s:%d, messages up to %d bytes (fixed until a restart)",
+        host,
+        port,
+        max_message_bytes,
+    )
     return server

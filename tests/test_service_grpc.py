@@ -341,3 +341,22 @@ def test_a_call_without_the_key_is_refused_before_its_message_arrives(model_dir)
             stop.set()
             for channel in channels:
                 channel.close()
+
+
+def test_a_reload_past_the_grpc_message_limit_fixed_at_startup_is_warned_about(model_dir, tmp_path):
+    from tests.conftest import server_process
+
+    port = free_port()
+    log = tmp_path / "server.log"
+    with server_process(model_dir, log=log, TRFP_GRPC_PORT=str(port)) as (url, _proc):
+        shutil.copytree(REPO / "models" / "Walker2d-v5", model_dir / ".Walker2d-v5.tmp")
+        (model_dir / ".Walker2d-v5.tmp").rename(model_dir / "Walker2d-v5")  # atomically, as export does
+        assert httpx.post(f"{url}/models/reload", timeout=60).status_code == 200
+        request = infer_request(np.zeros((100, 17), np.float32))
+        request.model_name = "Walker2d-v5"
+        assert call(f"127.0.0.1:{port}", "ModelInfer", request).model_name == "Walker2d-v5"  # served, within the limit
+    text = log.read_text()
+    assert "messages up to 131072 bytes (fixed until a restart)" in text  # 1024 x 2 x 32 + 64 KiB
+    warned = [line for line in text.splitlines() if "WARNING" in line and "gRPC message size limit" in line]
+    assert len(warned) == 1 and "model Walker2d-v5 serves" in warned[0], text[-2000:]  # not MultiGoal-v0
+    assert "143360 bytes" in warned[0] and "TRFP_MAX_BODY_BYTES" in warned[0]

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import logging
+
 from fastapi import APIRouter, Request
 
+from service.limits import largest_grpc_request, over_grpc_limit
 from service.routes import Core, request_credentials, require_json_or_none
 from service.schemas import ErrorBody, ModelList
 
 router = APIRouter(tags=["models"])
+log = logging.getLogger("trfp.service")
 
 
 def public_card(policy) -> dict:
@@ -32,6 +36,18 @@ def reload_models(request: Request, core: Core) -> ModelList:
     core.authenticate(request_credentials(request))
     require_json_or_none(request)
     core.registry.load_all()
+    grpc_limit = getattr(request.app.state, "grpc_message_limit", None)
+    if grpc_limit is not None:
+        for name in over_grpc_limit(core.settings, core.registry, grpc_limit):
+            needs = largest_grpc_request(core.settings, core.registry.models[name].card.obs_dim)
+            log.warning(
+                "model %s serves over HTTP, but its largest gRPC request (%d bytes) is over the gRPC "
+                "message size limit fixed at startup (%d bytes): larger gRPC requests get RESOURCE_EXHAUSTED "
+                "until a restart; set TRFP_MAX_BODY_BYTES for models added by reloads",
+                name,
+                needs,
+                grpc_limit,
+            )
     return list_models(request, core)
 
 
