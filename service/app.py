@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -20,13 +19,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from model_format.version import VERSION
 from service.batching import Batcher
 from service.core import ActingCore
 from service.drain import Drain
-from service.errors import RETRY_AFTER_S, Overloaded, ServiceError, error_body, http_status
+from service.errors import RETRY_AFTER_S, ClientGone, Overloaded, ServiceError, clipped, error_body, http_status
 from service.grpc_server import check_port_free, start_grpc_server
+from service.limits import body_limit, cached_body_limit
 from service.middleware import AccessGate, BodyLimit, Metrics
 from service.registry import ModelRegistry
 from service.routes import act, health, models, oip
@@ -58,10 +59,16 @@ def load_settings() -> Settings:
         raise SystemExit(f"invalid settings: {problems}") from None
 
 
+def _loc(error: dict) -> list:
+    """The error's ``loc``, each name cut by ``clipped`` (an unknown key the client sent
+    is a name here, and could be as long as the body)."""
+    return [clipped(p) if isinstance(p, str) else p for p in error["loc"]]
+
+
 def _field(error: dict) -> str:
     if error["type"] == "json_invalid":
         return "body"
-    parts = [str(p) for p in error["loc"] if p != "body"]
+    parts = [str(p) for p in _loc(error) if p != "body"]
     return ".".join(parts) or "body"
 
 
@@ -79,12 +86,16 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"retry-after": str(RETRY_AFTER_S)} if isinstance(exc, Overloaded) else None
         return JSONResponse(status_code=http_status(exc), content=error_body(exc), headers=headers)
 
+    @app.exception_handler(ClientDisconnect)
+    async def _client_left(request: Request, _exc: ClientDisconnect) -> JSONResponse:
+        """A client that left while its body was arriving is recorded as one that left before
+        its work started (499, nobody reads it): not a 500 with a traceback."""
+        return await _refused(request, ClientGone("the client disconnected before its body arrived"))
+
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
         """422 naming each offending field and what it expects."""
-        detail = [
-            {"loc": list(e["loc"]), "field": _field(e), "msg": _message(e), "type": e["type"]} for e in exc.errors()
-        ]
+        detail = [{"loc": _loc(e), "field": _field(e), "msg": _message(e), "type": e["type"]} for e in exc.errors()]
         summary = "; ".join(f"{d['field']}: {d['msg']}" for d in detail[:5])
         return JSONResponse(status_code=422, content={"error": summary, "detail": detail})
 
@@ -93,36 +104,6 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(
             status_code=exc.status_code, content={"error": str(exc.detail), "detail": []}, headers=exc.headers
         )
-
-
-# Bytes of one observation value as JSON at most ("-1.2345678901234567e-308," is 25).
-JSON_BYTES_PER_VALUE = 32
-BODY_OVERHEAD_BYTES = 64 * 1024
-
-
-def body_limit(settings: Settings, registry: ModelRegistry | None) -> int:
-    """TRFP_MAX_BODY_BYTES, else the largest valid request of the loaded models: max_batch
-    observations of the widest model as JSON, plus room for the other fields."""
-    if settings.max_body_bytes is not None:
-        return settings.max_body_bytes
-    widest = max((p.card.obs_dim for p in registry.models.values()), default=1) if registry else 1
-    return settings.max_batch * widest * JSON_BYTES_PER_VALUE + BODY_OVERHEAD_BYTES
-
-
-def cached_body_limit(settings: Settings, core: Callable[[], ActingCore | None]) -> Callable[[], int]:
-    """``body_limit`` for the models loaded now, computed again only when a reload swaps the
-    registry's dict of models (it scans every model: ~10 us a request otherwise)."""
-    cached: list = [object(), 0]  # [the models dict the limit was computed for, the limit]
-
-    def limit() -> int:
-        acting = core()
-        registry = acting.registry if acting is not None else None
-        models = registry.models if registry is not None else None
-        if models is not cached[0]:
-            cached[:] = [models, body_limit(settings, registry)]
-        return cached[1]
-
-    return limit
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -151,7 +132,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.core = core = ActingCore(settings, registry, batcher)
         grpc_server = None
         if settings.grpc_port is not None:
-            limit = body_limit(settings, registry)
+            # Fixed for the server's life: TRFP_MAX_BODY_BYTES, else the default for the
+            # models loaded now (a reload that adds a wider model is warned about).
+            app.state.grpc_message_limit = limit = body_limit(settings, registry)
             grpc_server = await start_grpc_server(core, settings.grpc_host, settings.grpc_port, limit)
         drain = Drain(core, settings.drain_delay_s, settings.drain_timeout_s, grpc_server)
         drain.install()  # SIGTERM: readiness fails, then the ports close, then in-flight work finishes

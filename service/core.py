@@ -19,7 +19,7 @@ import numpy as np
 
 from model_format import steps_refusal
 from model_format.runtime import Actions, OnnxPolicy
-from service.auth import key_matches
+from service.auth import Credentials, key_refusal
 from service.batching import Batcher, call_work, run_policy, runs_inline
 from service.errors import (
     RETRY_AFTER_S,
@@ -71,19 +71,22 @@ class ActingCore:
             return "no model is loaded"
         return None
 
-    def authenticate(self, api_key: str | None, authorization: str | None = None) -> None:
-        """Refuse unless the configured key is given (X-API-Key, or Bearer); constant-time.
+    def authenticate(self, given: Credentials) -> None:
+        """Refuse unless the configured key is given (X-API-Key, or Bearer), once; constant-time.
 
         Over HTTP the ASGI gate has checked it already, before the body was read; the core
-        checks again so that every transport (gRPC too) gets the same rule.
+        checks again, from the same ``service.auth.credentials``, so that every transport
+        (gRPC too) gets the same rule.
         """
-        if not self.key_given(api_key, authorization):
-            raise Unauthenticated("missing or wrong API key (send X-API-Key or Authorization: Bearer)")
+        expected = self.settings.api_key
+        refused = None if expected is None else key_refusal(expected.get_secret_value(), given)
+        if refused is not None:
+            raise Unauthenticated(refused)
 
-    def key_given(self, api_key: str | None, authorization: str | None = None) -> bool:
+    def key_given(self, given: Credentials) -> bool:
         """Whether the request carries the configured key, or none is configured."""
         expected = self.settings.api_key
-        return expected is None or key_matches(expected.get_secret_value(), api_key, authorization)
+        return expected is None or key_refusal(expected.get_secret_value(), given) is None
 
     def find_model(self, name: str | None) -> tuple[str, OnnxPolicy]:
         """The named (or default) model; refused naming the loaded ones otherwise."""
@@ -99,21 +102,23 @@ class ActingCore:
         return name, policy
 
     def sampler_settings(
-        self, policy: OnnxPolicy, steps: int | None, candidates: int | None, deterministic: bool
+        self, policy: OnnxPolicy, steps: int | None, candidates: int | None, deterministic: bool, options: str = ""
     ) -> tuple[int, int]:
         """Steps and candidates of a request: the card's defaults filled in, limits and the
-        step rule (``model_format.steps_refusal``) checked."""
+        step rule (``model_format.steps_refusal``) checked; refusals name ``{options}steps``
+        and ``{options}candidates``."""
         steps = steps if steps is not None else policy.card.sampler.steps
         candidates = candidates if candidates is not None else policy.card.sampler.default_candidates
         if steps > self.settings.max_steps:
-            raise OverLimit(f"steps must be at most {self.settings.max_steps}, got {steps}", "steps")
-        refusal = steps_refusal(steps, policy.card.sampler, stochastic=not deterministic)
-        if refusal is not None:
-            raise InvalidInput(refusal, "steps")
+            raise OverLimit(f"steps must be at most {self.settings.max_steps}, got {shown(steps)}", f"{options}steps")
         if candidates > self.settings.max_candidates:
             raise OverLimit(
-                f"candidates must be at most {self.settings.max_candidates}, got {candidates}", "candidates"
+                f"candidates must be at most {self.settings.max_candidates}, got {shown(candidates)}",
+                f"{options}candidates",
             )
+        refusal = steps_refusal(steps, policy.card.sampler, stochastic=not deterministic)
+        if refusal is not None:
+            raise InvalidInput(refusal, f"{options}steps")
         return steps, candidates
 
     async def act(
@@ -125,25 +130,28 @@ class ActingCore:
         deterministic: bool,
         seed: int | None,
         observations: Callable[[OnnxPolicy], np.ndarray],
-        api_key: str | None = None,
-        authorization: str | None = None,
+        credentials: Credentials = Credentials(),
         disconnected: Callable[[], Awaitable[bool]] | None = None,
         field: str = "observations",
+        options: str = "",
     ) -> Acted:
         """One request, in order: key, model, sampler settings, observations (decoded by the
         transport's ``observations(policy)``), the work limit, then the policy through the
         batcher under the request deadline. ``disconnected`` tells whether the client has
-        gone (checked before heavy work starts); ``field`` names the observations in errors."""
-        self.authenticate(api_key, authorization)
+        gone (checked before heavy work starts); ``field`` names the observations in errors,
+        and ``options`` + ``steps`` (or ``candidates``) the sampler options (``parameters.``
+        in the OIP, ``query.`` for ``/act/raw``)."""
+        self.authenticate(credentials)
         name, policy = self.find_model(model)
-        steps, candidates = self.sampler_settings(policy, steps, candidates, deterministic)
+        steps, candidates = self.sampler_settings(policy, steps, candidates, deterministic, options)
         obs = observations(policy)
         work = call_work(policy, obs.shape[0], steps, candidates, deterministic)
         if work > self.settings.max_work:
             raise OverLimit(
                 f"this request costs {work} actor evaluations (observations x candidates x evaluations per "
                 f"candidate); the limit is {self.settings.max_work} (TRFP_MAX_WORK): send fewer observations, "
-                "steps or candidates"
+                "steps or candidates",
+                (field, f"{options}steps", f"{options}candidates"),
             )
         if runs_inline(work, deterministic):
             # A small call runs on the event loop and returns at once: no disconnect check and

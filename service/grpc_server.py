@@ -24,10 +24,9 @@ import grpc
 
 from model_format.version import VERSION
 from protocol import SERVICE_NAME, method_path, oip
-from service.auth import is_public, key_matches
+from service.auth import Credentials, credentials, is_public, key_refusal
 from service.core import Acted, ActingCore
 from service.errors import (
-    SHOWN_CHARS,
     ClientGone,
     DeadlineExceeded,
     InvalidInput,
@@ -37,10 +36,18 @@ from service.errors import (
     Unauthenticated,
     UnknownModel,
     UnsupportedMediaType,
+    clipped,
     shown,
 )
 from service.metrics import REQUESTS, observe_request
-from service.tensors import MODEL_VERSION, OUTPUT_NAMES, PLATFORM, tensor_metadata, tensor_observations
+from service.tensors import (
+    MAX_ID_CHARS,
+    MODEL_VERSION,
+    OUTPUT_NAMES,
+    PLATFORM,
+    tensor_metadata,
+    tensor_observations,
+)
 
 log = logging.getLogger("trfp.service")
 
@@ -74,13 +81,12 @@ def grpc_status(exc: ServiceError) -> grpc.StatusCode:
 
 def refusal(exc: ServiceError) -> str:
     """The status details of a refusal: the field at fault, then what is wrong."""
-    return exc.message if exc.field is None else f"{exc.field}: {exc.message}"
+    return exc.located()
 
 
-def metadata_key(metadata) -> tuple[str | None, str | None]:
-    """``x-api-key`` and ``authorization`` of a call's metadata pairs."""
-    found = {key: value for key, value in metadata or () if key in ("x-api-key", "authorization")}
-    return found.get("x-api-key"), found.get("authorization")
+def metadata_key(metadata) -> Credentials:
+    """``x-api-key`` and ``authorization`` of a call's metadata pairs, read as HTTP reads the headers."""
+    return credentials(metadata or ())
 
 
 def sampler_parameters(parameters) -> dict:
@@ -91,7 +97,7 @@ def sampler_parameters(parameters) -> dict:
         kind = PARAMETERS.get(name)
         if kind is None:
             message = f"unknown parameter {shown(name)}; trfp reads {', '.join(PARAMETERS)}"
-            raise InvalidInput(message, f"parameters.{name[:SHOWN_CHARS]}")
+            raise InvalidInput(message, f"parameters.{clipped(name)}")
         given = param.WhichOneof("parameter_choice")
         if kind == "bool":
             if given != "bool_param":
@@ -229,12 +235,14 @@ class InferenceServicer:
         """Actions (and critic scores) for the observations of the one input tensor; an empty
         ``model_name`` is the default model, as in ``/act``."""
         self._check_version(request.model_name, request.model_version, "model_version")
+        if len(request.id) > MAX_ID_CHARS:  # echoed in the reply: refused before any work, as over HTTP
+            raise InvalidInput(f"must be at most {MAX_ID_CHARS} characters, got {len(request.id)}", "id")
         params = sampler_parameters(request.parameters)
         outputs = requested_outputs(request)
         # Without a key nothing reads the metadata: no tuple of it made per call.
-        api_key = authorization = None
+        given = Credentials()
         if self.core.settings.api_key is not None:
-            api_key, authorization = metadata_key(context.invocation_metadata())
+            given = metadata_key(context.invocation_metadata())
 
         async def gone() -> bool:
             return context.cancelled()
@@ -242,10 +250,10 @@ class InferenceServicer:
         done = await self.core.act(
             model=request.model_name or None,
             observations=input_observations(self.core, request),
-            api_key=api_key,
-            authorization=authorization,
+            credentials=given,
             disconnected=gone,
             field="inputs.0.data",
+            options="parameters.",
             **params,
         )
         reply = self.templates.reply(done, outputs)
@@ -260,7 +268,7 @@ class InferenceServicer:
     @staticmethod
     def _check_version(name: str, version: str, field: str) -> None:
         if version not in ("", MODEL_VERSION):
-            raise UnknownModel(f"model {name} has only version {MODEL_VERSION}, got {shown(version)}", field)
+            raise UnknownModel(f"model {shown(name)} has only version {MODEL_VERSION}, got {shown(version)}", field)
 
 
 class Undecodable:
@@ -313,29 +321,31 @@ def _observed(method: str, handler: Callable[..., Awaitable], instance: str) -> 
 
 
 class KeyGate(grpc.aio.ServerInterceptor):
-    """With a key set, every RPC but the health ones needs it, checked before the request
-    message is parsed: a call without the key costs nothing."""
+    """With a key set, every RPC but the health ones needs it, checked from the call's
+    metadata alone, before its request message arrives: a call without the key is refused
+    at once and holds no slot of ``MAX_CONCURRENT_RPCS`` (a client that never sends its
+    message cannot crowd out the open health RPCs)."""
 
     def __init__(self, api_key: str | None, public_paths: list[str]):
         self.api_key, self.public_paths = api_key, public_paths
 
     async def intercept_service(self, continuation, details: grpc.HandlerCallDetails):
-        """Pass the call on, or answer UNAUTHENTICATED without reading its message."""
+        """Pass the call on, or answer UNAUTHENTICATED without waiting for its message."""
         method = details.method.rsplit("/", 1)[-1]
         if self.api_key is None or method in HEALTH_METHODS or is_public(details.method, self.public_paths):
             return await continuation(details)
-        if key_matches(self.api_key, *metadata_key(details.invocation_metadata)):
+        refused = key_refusal(self.api_key, metadata_key(details.invocation_metadata))
+        if refused is None:
             return await continuation(details)
         route = details.method if details.method in KNOWN_PATHS else UNMATCHED_ROUTE
         REQUESTS.labels(route, grpc.StatusCode.UNAUTHENTICATED.name).inc()
 
-        async def refuse(_request: bytes, context: grpc.aio.ServicerContext):
-            await context.abort(
-                grpc.StatusCode.UNAUTHENTICATED,
-                "missing or wrong API key (send x-api-key or authorization: Bearer metadata)",
-            )
+        async def refuse(_requests, context: grpc.aio.ServicerContext):
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, refused)
 
-        return grpc.unary_unary_rpc_method_handler(refuse)  # no deserializer: the bytes stay unread
+        # A stream-unary handler starts as soon as the call does (a unary-unary one would
+        # first wait for the whole message); no deserializer: any bytes that came stay unread.
+        return grpc.stream_unary_rpc_method_handler(refuse)
 
 
 def service_handler(core: ActingCore) -> grpc.GenericRpcHandler:
@@ -383,5 +393,10 @@ async def start_grpc_server(core: ActingCore, host: str, port: int, max_message_
     except RuntimeError as exc:
         raise SystemExit(f"TRFP_GRPC_PORT: cannot listen on {host}:{port} ({exc})") from None
     await server.start()
-    log.info("gRPC (Open Inference Protocol v2) on %s:%d", host, port)
+    log.info(
+        "gRPC (Open Inference Protocol v2) on %s:%d, messages up to %d bytes (fixed until a restart)",
+        host,
+        port,
+        max_message_bytes,
+    )
     return server

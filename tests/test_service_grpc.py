@@ -89,6 +89,13 @@ def test_raw_and_typed_contents_in_fp32_and_fp64_give_the_same_actions(servers, 
     assert [o.name for o in reply.outputs] == ["action", "q_value"] and list(reply.outputs[0].shape) == [3, 2]
 
 
+def test_an_id_of_256_characters_is_echoed(servers):
+    _, target, _ = servers
+    request = infer_request()
+    request.id = "i" * 256  # the HTTP route's limit too
+    assert call(target, "ModelInfer", request).id == "i" * 256
+
+
 def test_one_observation_and_the_default_model(servers):
     _, target, _ = servers
     request = infer_request(OBS[0])
@@ -141,6 +148,10 @@ BAD = [
     # A client's string echoed whole would overflow gRPC's 16 KB metadata limit.
     (_with(model_name="x" * 20_000), "NOT_FOUND", "unknown model '" + "x" * 64 + "'..."),
     (_with(model_version="v" * 20_000), "NOT_FOUND", "got '" + "v" * 64 + "'..."),
+    (_with(model_name="m" * 20_000, model_version="2"), "NOT_FOUND", "model_version: model '" + "m" * 64 + "'..."),
+    (_with(tensor={"shape": [1] * 20_000}), "INVALID_ARGUMENT", "inputs.0.shape: shape [1, 1,"),
+    (_with(tensor={"shape": [1] * 2_000}), "INVALID_ARGUMENT", "inputs.0.shape: shape [1, 1,"),
+    (_with(id="i" * 257), "INVALID_ARGUMENT", "id: must be at most 256 characters, got 257"),
     (_with(tensor={"name": "obs"}), "INVALID_ARGUMENT", "inputs.0.name"),
     (_with(tensor={"datatype": "INT32"}), "INVALID_ARGUMENT", "FP32 or FP64"),
     (_with(tensor={"shape": [3, 3]}), "INVALID_ARGUMENT", "needs 36 bytes"),
@@ -162,8 +173,8 @@ BAD = [
     (_with(param=("steps", "string_param", "4")), "INVALID_ARGUMENT", "int64_param"),
     (_with(param=("seed", "int64_param", -1)), "INVALID_ARGUMENT", "parameters.seed"),
     (_with(param=("deterministic", "int64_param", 1)), "INVALID_ARGUMENT", "bool_param"),
-    (_with(param=("steps", "int64_param", 33)), "RESOURCE_EXHAUSTED", "steps must be at most 32"),
-    (_with(param=("candidates", "int64_param", 65)), "RESOURCE_EXHAUSTED", "candidates"),
+    (_with(param=("steps", "int64_param", 33)), "RESOURCE_EXHAUSTED", "parameters.steps: steps must be at most 32"),
+    (_with(param=("candidates", "int64_param", 65)), "RESOURCE_EXHAUSTED", "parameters.candidates: candidates"),
     (_with(tensor={"shape": [1025, 2]}, raw=[b"\0" * 8200]), "RESOURCE_EXHAUSTED", "at most"),
 ]
 
@@ -174,6 +185,7 @@ def test_bad_requests_get_a_clear_status_and_the_server_stays_up(servers, bad, c
     with pytest.raises(grpc.RpcError) as caught:
         call(target, "ModelInfer", bad(infer_request()))
     assert caught.value.code().name == code and words in caught.value.details(), caught.value.details()
+    assert len(caught.value.details()) < 500  # client input is quoted cut
     assert call(target, "ServerLive", oip.ServerLiveRequest()).live
 
 
@@ -225,7 +237,13 @@ def test_the_key_is_checked_before_the_message_is_read(model_dir):
             ("ModelMetadata", oip.ModelMetadataRequest(name=MODEL)),
             ("ModelInfer", infer_request()),
         ):
-            for metadata in (None, (("x-api-key", "wrong"),), (("authorization", "Bearer wrong"),)):
+            for metadata in (
+                None,
+                (("x-api-key", "wrong"),),
+                (("authorization", "Bearer wrong"),),
+                (("x-api-key", "wrong"), ("x-api-key", "sekret")),  # sent twice: refused, whichever comes first
+                (("x-api-key", "sekret"), ("x-api-key", "wrong")),
+            ):
                 with pytest.raises(grpc.RpcError) as caught:
                     call(target, method, request, metadata=metadata)
                 assert caught.value.code() == grpc.StatusCode.UNAUTHENTICATED and "API key" in caught.value.details()
@@ -300,3 +318,53 @@ def test_every_domain_error_has_an_http_and_a_grpc_status():
     for kind in kinds:
         error = kind("x")
         assert 400 <= http_status(error) < 600 and grpc_status(error) != grpc.StatusCode.OK, kind
+
+
+def test_a_call_without_the_key_is_refused_before_its_message_arrives(model_dir):
+    import threading
+
+    port = free_port()
+    target = f"127.0.0.1:{port}"
+    stop = threading.Event()
+
+    def silent():  # a client that opens the call and never sends its message
+        stop.wait()
+        return
+        yield
+
+    with serve(model_dir, TRFP_GRPC_PORT=str(port), TRFP_API_KEY="sekret"):
+        channels = [grpc.insecure_channel(target) for _ in range(6)]
+        try:
+            calls = [
+                channels[i % 6]
+                .stream_unary(method_path("ModelInfer"))
+                .future(silent(), metadata=(("x-api-key", "wrong"),), timeout=20)
+                for i in range(520)  # more than the server's 512 concurrent RPCs
+            ]
+            codes = {call.exception(timeout=10).code() for call in calls}
+            assert codes == {grpc.StatusCode.UNAUTHENTICATED}  # each refused with its message still unsent
+            assert call(target, "ServerLive", oip.ServerLiveRequest(), timeout=5).live
+            assert call(target, "ServerReady", oip.ServerReadyRequest(), timeout=5).ready
+        finally:
+            stop.set()
+            for channel in channels:
+                channel.close()
+
+
+def test_a_reload_past_the_grpc_message_limit_fixed_at_startup_is_warned_about(model_dir, tmp_path):
+    from tests.conftest import server_process
+
+    port = free_port()
+    log = tmp_path / "server.log"
+    with server_process(model_dir, log=log, TRFP_GRPC_PORT=str(port)) as (url, _proc):
+        shutil.copytree(REPO / "models" / "Walker2d-v5", model_dir / ".Walker2d-v5.tmp")
+        (model_dir / ".Walker2d-v5.tmp").rename(model_dir / "Walker2d-v5")  # atomically, as export does
+        assert httpx.post(f"{url}/models/reload", timeout=60).status_code == 200
+        request = infer_request(np.zeros((100, 17), np.float32))
+        request.model_name = "Walker2d-v5"
+        assert call(f"127.0.0.1:{port}", "ModelInfer", request).model_name == "Walker2d-v5"  # served, within the limit
+    text = log.read_text()
+    assert "messages up to 131072 bytes (fixed until a restart)" in text  # 1024 x 2 x 32 + 64 KiB
+    warned = [line for line in text.splitlines() if "WARNING" in line and "gRPC message size limit" in line]
+    assert len(warned) == 1 and "model Walker2d-v5 serves" in warned[0], text[-2000:]  # not MultiGoal-v0
+    assert "143360 bytes" in warned[0] and "TRFP_MAX_BODY_BYTES" in warned[0]

@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
-from tests.conftest import REPO, post, serve
+from tests.conftest import REPO, post, serve, server_process
 
 MODEL = "MultiGoal-v0"
 
@@ -420,3 +420,120 @@ def test_the_deployment_bounds_slow_clients_and_drops_privileges():
         assert key in compose, key
     dockerfile = (REPO / "docker" / "Dockerfile").read_text()
     assert "--timeout-keep-alive" in dockerfile and "uvicorn[standard]" in (REPO / "pyproject.toml").read_text()
+
+
+# -- A client that leaves mid-body: recorded as gone (499), never a 500 or a traceback.
+
+
+@pytest.mark.parametrize("parser", ["h11", "httptools"])
+def test_a_client_that_leaves_mid_body_is_a_499_not_a_500(model_dir, tmp_path, parser):
+    log = tmp_path / "server.log"
+    routes = ["/act", "/act/raw", f"/v2/models/{MODEL}/infer"]
+    with server_process(model_dir, parser, log=log) as (url, _proc):
+        port = int(url.rsplit(":", 1)[1])
+        for path in routes:
+            with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+                sock.sendall(
+                    b"POST %s HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                    b"Content-Length: 1000\r\n\r\n{" % path.encode()
+                )
+                time.sleep(0.1)  # the route is reading the body when the client leaves
+        deadline = time.time() + 5
+        while True:
+            metrics = httpx.get(f"{url}/metrics").text
+            gone = [line for line in metrics.splitlines() if line.startswith("trfp_requests_total") and "499" in line]
+            if len(gone) == len(routes) or time.time() > deadline:
+                break
+            time.sleep(0.05)
+    assert 'status="500"' not in metrics
+    for path in ["/act", "/act/raw", "/v2/models/{name}/infer"]:
+        assert any(f'route="{path}"' in line for line in gone), (path, gone)
+    text = log.read_text()
+    assert "Traceback" not in text and "ClientDisconnect" not in text, text[-2000:]
+    access = [line.split("trfp.access ", 1)[1] for line in text.splitlines() if "trfp.access" in line]
+    statuses = [json.loads(line)["status"] for line in access]
+    assert statuses.count(499) == len(routes), statuses
+
+
+# -- X-Request-Id: a client's id is echoed and logged only if it is short and plain.
+
+
+def test_a_long_or_odd_request_id_is_replaced_not_echoed(model_dir, monkeypatch, caplog):
+    kept = "Ab0._:-~!" + "x" * 119  # 128 visible ASCII characters
+    refused = [b"a" * 129, b"a" * 100_000, b"\xff\xfe\xe9", b"a b", b"a\tb"]
+    with TestClient(_app(monkeypatch, model_dir, TRFP_API_KEY="k")) as c, caplog.at_level("INFO", "trfp.access"):
+        for path in ("/healthz", "/act", "/readyz"):  # open, refused without the key (401), open
+            assert c.get(path, headers={"x-request-id": kept}).headers["x-request-id"] == kept
+            for value in refused:
+                caplog.clear()
+                r = c.get(path, headers={"x-request-id": value})
+                made = r.headers["x-request-id"]
+                assert len(made) == 32 and int(made, 16) >= 0, (path, value[:10], made[:100])
+                logged = json.loads(caplog.records[-1].getMessage())
+                assert logged["request_id"] == made
+
+
+# -- Messages that quote client input are bounded, and name the field as the client sent it.
+
+
+def test_refusals_quote_client_input_cut_and_name_the_field_as_sent(model_dir, monkeypatch):
+    huge = int("9" * 4300)  # the most digits pydantic reads
+    obs = np.zeros((1, 2), "<f4").tobytes()
+    with TestClient(_app(monkeypatch, model_dir, TRFP_MAX_WORK="1000")) as c:
+        for name in ("steps", "candidates"):
+            r = post(c, observation=[0.0, 0.0], **{name: huge})
+            assert r.status_code == 422 and len(r.content) < 600, r.text[:200]
+            assert r.json()["detail"][0]["field"] == name and "..." in r.json()["error"]
+            r = c.post(
+                f"/act/raw?{name}={'9' * 4000}", content=obs, headers={"content-type": "application/octet-stream"}
+            )
+            assert r.status_code == 422 and len(r.content) < 600, r.text[:200]
+            detail = r.json()["detail"][0]
+            assert detail["field"] == f"query.{name}" and detail["loc"] == ["query", name], detail
+            tensor = {"name": "observation", "shape": [1, 2], "datatype": "FP32", "data": [0, 0]}
+            r = c.post(f"/v2/models/{MODEL}/infer", json={"inputs": [tensor], "parameters": {name: huge}})
+            assert r.status_code == 422 and len(r.content) < 600, r.text[:200]
+            assert r.json()["detail"][0]["field"] == f"parameters.{name}", r.json()
+        # The work limit names the fields it counts.
+        r = post(c, observations=[[0.0, 0.0]] * 100, steps=4, candidates=4)
+        assert [d["field"] for d in r.json()["detail"]] == ["observations", "steps", "candidates"], r.json()
+        assert r.json()["error"].startswith("observations, steps, candidates: this request costs 2800")
+        r = c.post(
+            "/act/raw?steps=4&candidates=4", content=obs * 100, headers={"content-type": "application/octet-stream"}
+        )
+        assert [d["loc"] for d in r.json()["detail"]] == [["body", "body"], ["query", "steps"], ["query", "candidates"]]
+        # An unknown key as long as the body is named cut, not echoed whole.
+        r = post(c, observation=[0.0, 0.0], **{"k" * 100_000: 1})
+        assert r.status_code == 422 and len(r.content) < 1000 and "kkk..." in r.json()["error"], r.text[:200]
+
+
+# -- A key header sent twice: refused at the gate, before the body is read, whichever comes first.
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [
+        [(b"x-api-key", b"wrong"), (b"x-api-key", b"k")],
+        [(b"x-api-key", b"k"), (b"x-api-key", b"wrong")],
+        [(b"x-api-key", b"k"), (b"x-api-key", b"k")],
+        [(b"authorization", b"Bearer wrong"), (b"authorization", b"Bearer k")],
+    ],
+)
+def test_a_repeated_key_header_is_refused_before_the_body_is_read(model_dir, monkeypatch, keys):
+    app = _app(monkeypatch, model_dir, TRFP_API_KEY="k")
+    reads, sent = [], []
+
+    async def receive():
+        reads.append(1)
+        return {"type": "http.request", "body": json.dumps({"observation": [0.0, 0.0]}).encode(), "more_body": False}
+
+    async def send(message):
+        sent.append(message)
+
+    headers = [(b"content-type", b"application/json"), (b"content-length", b"27"), *keys]
+    asyncio.run(app(_http_scope(app, "/act", headers), receive, send))
+    assert sent[0]["status"] == 401 and reads == [], sent
+    assert b"more than one" in sent[1]["body"]
+    with TestClient(app) as c:  # the open /readyz reads the key the same way: the count only
+        ready = c.get("/readyz", headers=[(k.decode(), v.decode()) for k, v in keys]).json()
+        assert "models" not in ready and ready["loaded"] == 1
