@@ -230,3 +230,17 @@ def test_agent_drives_every_mujoco_task_of_the_paper(env_id):
     metrics = agent.update(buffer.sample(4))
     assert all(torch.isfinite(v) for v in metrics.values())
     env.close()
+
+
+def test_a_config_written_before_surrogate_u0_existed_reads_as_the_papers_accounting():
+    # Configs without the field predate --no-surrogate-u0: their runs counted log N(u0).
+    data = TrainConfig().to_dict()
+    del data["surrogate_u0"]
+    assert TrainConfig.from_dict(data).surrogate_u0 is True
+    assert TrainConfig.from_dict(TrainConfig().to_dict()).surrogate_u0 is False  # a written field is kept
+    from tests.conftest import REPO
+    from training.run.checkpoint import load_config
+
+    for name in ("ablation-IP-notail-s0", "ablation-IP-notail-s1"):  # the L=0 ablation, run with --surrogate-u0
+        config = load_config(REPO / "docs" / "runs" / name)
+        assert (config.tail_steps, config.surrogate_u0) == (0, True)

@@ -176,7 +176,9 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
         """Inverse of ``to_dict``; unknown keys, and values of the wrong JSON type (a
-        string for a number, a number for a list), are a ``ValueError`` naming the key."""
+        string for a number, a number for a list), are a ``ValueError`` naming the key.
+        A missing key takes its default, except ``surrogate_u0``: a config written before
+        that field existed counted log N(u0), so it reads as ``True``."""
         if not isinstance(data, dict):
             raise ValueError(f"a config is a mapping of fields, got {type(data).__name__}")
         hints = typing.get_type_hints(cls)
@@ -184,6 +186,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
         data = dict(data)
+        # A config without surrogate_u0 predates the field (before --no-surrogate-u0 existed),
+        # when log N(u0) was always counted: the paper's accounting, not today's default.
+        data.setdefault("surrogate_u0", True)
         for key, value in data.items():
             if not _json_type_fits(value, hints[key]):
                 raise ValueError(f"config key {key!r} must be {_type_name(hints[key])}, got {value!r:.60}")
