@@ -21,7 +21,7 @@ def _agent(**overrides) -> TRFPAgent:
 
 @pytest.mark.parametrize("tail", [0, 1, 2])
 def test_update_runs_and_changes_every_network(tail):
-    agent = _agent(tail_steps=tail, batch_size=16)
+    agent = _agent(tail_steps=tail, batch_size=16, surrogate_u0=tail == 0)  # L = 0 needs --surrogate-u0
     from training.algo.buffer import ReplayBuffer
 
     buffer = ReplayBuffer(64, 3, 2, torch.device("cpu"))
@@ -37,7 +37,7 @@ def test_update_runs_and_changes_every_network(tail):
 
 
 def test_tail_off_ablation_still_trains_the_actor():
-    agent = _agent(tail_steps=0, straightening=False)
+    agent = _agent(tail_steps=0, straightening=False, surrogate_u0=True)
     obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
     with torch.no_grad():
         u_cut = integrate(agent.actor, obs, u0, agent.prefix_plan)

@@ -101,6 +101,7 @@ def test_a_bf16_run_records_its_precision_resumes_in_fp32_and_exports(tmp_path):
         (["--flow-steps", "0"], "--flow-steps (K) must be at least 1"),
         (["--tail-steps", "5"], "--tail-steps (L=5) must not exceed --flow-steps (K=4)"),
         (["--batch-size", "0"], "--batch-size must be at least 1"),
+        (["--tail-steps", "0"], "--tail-steps 0 needs --surrogate-u0 (the paper's accounting"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, message):
@@ -125,6 +126,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, message
         ("target_entropy", math.nan, "--target-entropy must be a finite number"),
         ("hidden_sizes", (10**12,), "--hidden-sizes must be positive widths, at most 65536"),
         ("device", "bogus", "--device must be auto, cpu, cuda, cuda:N or mps"),
+        ("tail_steps", 0, "--tail-steps 0 needs --surrogate-u0"),
     ],
 )
 def test_values_that_would_fail_later_are_refused_by_name(field, value, message):
@@ -244,3 +246,8 @@ def test_a_config_written_before_surrogate_u0_existed_reads_as_the_papers_accoun
     for name in ("ablation-IP-notail-s0", "ablation-IP-notail-s1"):  # the L=0 ablation, run with --surrogate-u0
         config = load_config(REPO / "docs" / "runs" / name)
         assert (config.tail_steps, config.surrogate_u0) == (0, True)
+
+
+def test_the_tail_off_ablation_is_accepted_with_the_papers_accounting():
+    # L = 0 under the tail-only accounting is refused (above); with log N(u0) it is the ablation.
+    TrainConfig(tail_steps=0, surrogate_u0=True).validate()

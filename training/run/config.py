@@ -75,7 +75,9 @@ class TrainConfig:
     alpha_lr: float = _opt(3e-4, "temperature learning rate (appendix: 3e-4)")
     tau: float = _opt(0.005, "Polyak rate of the target critics (SAC's 0.005; not in the table)")
     flow_steps: int = _opt(4, "K, flow steps of the hybrid sampler (appendix: 4)")
-    tail_steps: int = _opt(1, "L, stochastic tail steps, the last L of K (appendix: 1); 0 = tail off")
+    tail_steps: int = _opt(
+        1, "L, stochastic tail steps, the last L of K (appendix: 1); 0 = tail off (needs --surrogate-u0)"
+    )
     solver: str = _opt("heun", "ODE solver of the deterministic prefix", choices=("heun", "euler"))
     prefix_network: str = _opt(
         "shared",
@@ -90,7 +92,7 @@ class TrainConfig:
         False,
         "count log N(u0) in the surrogate log-likelihood, as the paper does (Eq. surrogate_logp); off by "
         "default: the critic target, actor and alpha losses use the tail term alone, a lower bound of the "
-        "entropy (docs/results/entropy-decision.md)",
+        "entropy (docs/results/entropy-decision.md); --tail-steps 0 needs it on",
     )
     init_alpha: float = _opt(1.0, "initial temperature alpha (SAC's 1.0; not in the table)")
     learning_starts: int = _opt(5000, "uniform random actions before learning starts")
@@ -131,6 +133,12 @@ class TrainConfig:
                 self.prefix_network == "shared" or self.tail_steps >= 1,
                 "--prefix-network separate needs a stochastic tail (--tail-steps 1 or more): with L = 0 the "
                 "RL loss would train no network",
+            ),
+            (
+                self.tail_steps >= 1 or self.surrogate_u0,
+                "--tail-steps 0 needs --surrogate-u0 (the paper's accounting, which counts log N(u0)): without "
+                "a stochastic tail the tail-only log-likelihood is the squash's log-det alone, which bounds no "
+                "entropy, and alpha would penalise the action's magnitude instead",
             ),
             (widths(self.hidden_sizes), f"--hidden-sizes must be positive widths, at most {MAX_WIDTH}"),
             (
