@@ -71,6 +71,14 @@ def test_separate_prefix_needs_a_tail():
         SamplerSpec(steps=4, tail=0, solver="heun", default_candidates=1, prefix_network="separate")
 
 
+def test_separate_prefix_needs_straightening():
+    # L_fm is v_ode's only loss: without it v_ode would stay at its random initial weights.
+    for off in ({"straightening": False}, {"fm_weight": 0.0}):
+        with pytest.raises(ValueError, match="--prefix-network separate needs flow straightening"):
+            TrainConfig(prefix_network="separate", **off).validate()
+        TrainConfig(prefix_network="shared", **off).validate()  # the shared ablation stays
+
+
 def test_prefix_and_one_step_depend_on_v_ode_only():
     agent = _agent()
     obs, u0 = torch.randn(8, 3), torch.randn(8, 2)
@@ -111,6 +119,7 @@ def test_update_moves_both_networks_and_each_has_its_own_adam_state():
 
 
 def test_without_straightening_v_ode_stays_put():
+    # Why TrainConfig.validate refuses separate without straightening (the agent itself does not).
     agent = _agent(batch_size=16, straightening=False)
     before = [p.clone() for p in agent.ode_actor.parameters()]
     agent.update(_buffer().sample(16))

@@ -135,6 +135,11 @@ class TrainConfig:
                 "RL loss would train no network",
             ),
             (
+                self.prefix_network == "shared" or (self.straightening and self.fm_weight > 0),
+                "--prefix-network separate needs flow straightening (--straightening and --fm-weight above 0): "
+                "L_fm is the only loss that trains v_ode, which runs every prefix step and one-step sampling",
+            ),
+            (
                 self.tail_steps >= 1 or self.surrogate_u0,
                 "--tail-steps 0 needs --surrogate-u0 (the paper's accounting, which counts log N(u0)): without "
                 "a stochastic tail the tail-only log-likelihood is the squash's log-det alone, which bounds no "
