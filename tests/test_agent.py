@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -178,3 +179,36 @@ def test_adam_is_fused_and_stays_fused_after_loading_an_older_checkpoint():
     reloaded = (again.actor_opt, again.critic_opt, again.alpha_opt, again.ode_opt)
     assert all(group["fused"] for opt in reloaded for group in opt.param_groups)
     again.update(_fixed_batch())  # the loaded Adam state steps under the fused kernel
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_explore_keeps_a_saturated_action_inside_an_asymmetric_box(sign):
+    # tanh(+-30) is +-1 in float32, and tanh * scale + bias leaves this box by one ulp
+    # (dim 0 above high at +30, dim 1 below low at -30): explore clips, as the export does.
+    low, high = np.array([-1.1, 0.3], np.float32), np.array([0.2, 1.7], np.float32)
+    agent = TRFPAgent(TrainConfig(hidden_sizes=(16, 16)), 3, low, high, torch.device("cpu"))
+    sample = agent._sample
+    agent._sample = lambda obs, u_cut, u0, fields=None: sample(obs, torch.full_like(u_cut, 30.0 * sign), u0, fields)
+    action = agent.explore(np.zeros(3, np.float32))
+    assert np.all(action >= low) and np.all(action <= high), action
+    assert np.array_equal(action, high if sign > 0 else low)  # saturated: the box's edge itself
+
+
+def test_explore_on_a_symmetric_box_is_exact_without_the_clip():
+    # MuJoCo's boxes are symmetric: bias is 0 and scale is high, so tanh * scale + bias never
+    # leaves the box and the clip changes no action (the runs in progress stay bit for bit).
+    high = np.array([1.0, 0.4], np.float32)
+    agent = TRFPAgent(TrainConfig(hidden_sizes=(16, 16)), 3, -high, high, torch.device("cpu"))
+    sample = agent._sample
+    raw = []
+
+    def spy(obs, u_cut, u0, fields=None):
+        out = sample(obs, u_cut * 40.0, u0, fields)  # far into tanh's saturation, and around it
+        raw.append(out[0].clone())
+        return out
+
+    agent._sample = spy
+    for _ in range(50):
+        action = agent.explore(np.random.randn(3).astype(np.float32))
+        assert np.array_equal(action, raw[-1][0].numpy())
+    assert np.array_equal(np.abs(np.concatenate([r.numpy() for r in raw])).max(0), high)  # the edges were hit

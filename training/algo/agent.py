@@ -90,6 +90,7 @@ class TRFPAgent:
         low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
         high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
         self.action_scale, self.action_bias = (high - low) / 2.0, (high + low) / 2.0
+        self.action_low, self.action_high = low, high  # the env's box, which explore clamps to
 
         actor, ode_actor = build_actors(config, obs_dim, self.act_dim)
         self.actor = actor.to(device)
@@ -160,6 +161,9 @@ class TRFPAgent:
             u0 = torch.randn(1, self.act_dim, device=self.device)
             u_cut = integrate(self.fields, obs_t, u0, self.prefix_plan)
             action, _, _, _ = self._sample(obs_t, u_cut, u0)
+            # tanh * scale + bias can round one ulp out of an asymmetric box: clip to it, as the
+            # exported graph does (a symmetric box's actions are exact, so there it changes nothing).
+            action = torch.clamp(action, self.action_low, self.action_high)
             return action[0].cpu().numpy()
 
     @torch.no_grad()
