@@ -302,3 +302,40 @@ def test_without_a_signal_the_previous_handlers_come_back():
     with StopRequest():
         assert signal.getsignal(signal.SIGTERM) != before
     assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_a_cuda_runs_generator_is_checkpointed_and_restored(tmp_path, monkeypatch):
+    import io
+
+    import training.train
+    from training.run.checkpoint import save_checkpoint
+
+    config = TrainConfig(
+        env="MultiGoal-v0", steps=200, learning_starts=100, eval_every=200, eval_episodes=1,
+        hidden_sizes=(16, 16), batch_size=16, checkpoint_every=200, threads=1, device="cpu",
+    )  # fmt: skip
+    run = TrainingRun(config, tmp_path / "run")
+    run.run()
+    # A CPU run's state file holds no CUDA record (the records it held before there was one),
+    # and a state file without one loads: cuda_rng is None.
+    state, manifest = load_checkpoint(run.out)
+    raw = torch.load(io.BytesIO((checkpoint_dir(run.out) / manifest.state_file).read_bytes()), weights_only=True)
+    assert state.cuda_rng is None and "cuda_rng" not in raw
+    # What a CUDA run saves (no GPU here: torch.cuda's generator calls are stood in for).
+    generator = torch.randint(0, 256, (16,), dtype=torch.uint8)
+    saved, restored = [], []
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": saved.append(device) or generator.clone())
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda new, device="cuda": restored.append((new, device)))
+    run.device = torch.device("cuda")
+    save_checkpoint(run.out, run.state(finished=True), run.manifest)
+    assert saved == [torch.device("cuda")] and torch.equal(load_checkpoint(run.out)[0].cuda_rng, generator)
+    # A resume on CUDA puts it back on the run's device (after manual_seed reset it) ...
+    monkeypatch.setattr(training.train, "load_checkpoint", lambda out, map_location: load_checkpoint(out))
+    resumed = TrainingRun(TrainConfig.from_dict(config.to_dict()), run.out, resume=True)
+    resumed.device = torch.device("cuda")
+    resumed.restore()
+    assert len(restored) == 1 and torch.equal(restored[0][0], generator) and restored[0][1] == torch.device("cuda")
+    assert restored[0][0].device.type == "cpu"  # torch.cuda.set_rng_state takes a CPU tensor
+    # ... and a resume on CPU leaves torch.cuda alone.
+    TrainingRun(TrainConfig.from_dict(config.to_dict()), run.out, resume=True).restore()
+    assert len(restored) == 1

@@ -163,6 +163,10 @@ class TrainingRun:
         except CheckpointError as exc:
             raise UsageError(str(exc)) from None
         torch.set_rng_state(state.torch_rng.cpu())  # map_location may have moved it
+        if self.device.type == "cuda" and state.cuda_rng is not None:
+            # Every draw of a CUDA run is on this generator; manual_seed above reset it to the
+            # run's first state. (A state file from a CPU run, or from before cuda_rng, has none.)
+            torch.cuda.set_rng_state(state.cuda_rng.cpu(), self.device)
         self.env.action_space.np_random.bit_generator.state = json.loads(state.action_space_rng)
         self.step, self.wall_offset = state.step, state.wall_time_s
         self.episodes, self.updates, self.last_eval = state.episodes, state.updates, state.last_eval
@@ -201,6 +205,7 @@ class TrainingRun:
             action_high=space.high.tolist(),
             agent=self.agent.state_dict(),
             torch_rng=torch.get_rng_state(),
+            cuda_rng=torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
             action_space_rng=json.dumps(space.np_random.bit_generator.state),
         )
 

@@ -6,7 +6,9 @@ or to sync to object storage, and it grows only by what is new:
     checkpoint/manifest.json                  the commit point: step, versions, and every
                                               file below with its sha256
     checkpoint/state-000123456.pt             networks, target networks, optimizers,
-                                              temperature, RNG states, counters
+                                              temperature, RNG states (torch's CPU
+                                              generator, and a CUDA run's device
+                                              generator), counters
                                               (the SAC baseline's: state-000123456.zip,
                                               SB3's model zip, ``SB3_STATE_SUFFIX``)
     checkpoint/actions/000000000-000010000.npz
@@ -217,9 +219,17 @@ class Checkpoint:
     action_low: list[float]
     action_high: list[float]
     agent: dict  # TRFPAgent.state_dict()
-    torch_rng: torch.Tensor
+    torch_rng: torch.Tensor  # torch's CPU generator (torch.get_rng_state)
     action_space_rng: str  # JSON of the action space's numpy bit generator state
     format: int = CHECKPOINT_FORMAT
+    # The generator of the run's CUDA device (torch.cuda.get_rng_state), which every draw of
+    # a CUDA run uses; None on CPU, and in state files written before it was saved.
+    cuda_rng: torch.Tensor | None = None
+
+
+# Checkpoint fields a state file holds only when set: a CPU run's state file has the same
+# records as before cuda_rng existed, and an older state file without it still loads.
+OPTIONAL_STATE_FIELDS = frozenset({"cuda_rng"})
 
 
 @dataclass
@@ -292,7 +302,9 @@ def save_checkpoint(run_dir: Path, state: Checkpoint, manifest: Manifest) -> Man
     import torch
 
     blob = io.BytesIO()
-    torch.save({f.name: getattr(state, f.name) for f in dataclasses.fields(Checkpoint)}, blob)
+    records = {f.name: getattr(state, f.name) for f in dataclasses.fields(Checkpoint)}
+    records = {k: v for k, v in records.items() if not (k in OPTIONAL_STATE_FIELDS and v is None)}
+    torch.save(records, blob)
     return commit_state(run_dir, manifest, state.step, blob.getvalue(), TRFP_STATE_SUFFIX)
 
 
@@ -371,10 +383,10 @@ def load_checkpoint(run_dir: Path, map_location: str | torch.device = "cpu") -> 
     if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} does not hold a format-{CHECKPOINT_FORMAT} state record")
     names = {f.name for f in dataclasses.fields(Checkpoint)}
-    missing = sorted(names - set(raw))
+    missing = sorted(names - OPTIONAL_STATE_FIELDS - set(raw))
     if missing:
         raise CheckpointError(f"{path} lacks {', '.join(missing)}")
-    return Checkpoint(**{k: raw[k] for k in names}), manifest
+    return Checkpoint(**{k: raw[k] for k in names if k in raw}), manifest
 
 
 def load_chunk(run_dir: Path, chunk: Chunk, act_dim: int) -> ChunkData:
