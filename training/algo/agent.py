@@ -140,15 +140,17 @@ class TRFPAgent:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The tail of the hybrid sampler from the detached prefix state ``u_cut``.
 
-        Returns the action, its surrogate log-likelihood in action space
-        (log N(u0) + tail transitions - log|det d a / d u_K|), the end state u_K, and the
-        first tail velocity. ``fields``: the update's compute (default: the fp32 modules).
+        Returns the action, its surrogate log-likelihood in action space, the end state
+        u_K, and the first tail velocity. The log-likelihood is the tail transitions minus
+        log|det d a / d u_K| (the tail-only accounting, the default), plus log N(u0) with
+        ``--surrogate-u0`` (the paper's Eq. surrogate_logp). ``fields``: the update's
+        compute (default: the fp32 modules).
         """
         eps = torch.randn(len(self.tail_plan), *u_cut.shape, device=self.device)
         fields = fields or self.fields
         u_end, tail_log_prob, first_velocity = stochastic_tail(fields, obs, u_cut, self.tail_plan, eps)
         log_prob = tail_log_prob - squash_log_det(u_end, self.action_scale)
-        if self.config.surrogate_u0:  # the ablation --no-surrogate-u0 leaves it out
+        if self.config.surrogate_u0:  # the paper's accounting; the default (tail-only) leaves it out
             log_prob = log_prob + standard_normal_log_prob(u0)
         return squash(u_end, self.action_scale, self.action_bias), log_prob, u_end, first_velocity
 
