@@ -6,7 +6,7 @@ import json
 import shutil
 
 from model_format import load_card, read_card
-from tests.conftest import call_main, run_module
+from tests.conftest import SERVED_MODEL, call_main, run_module
 from training.evaluate import main as evaluate_main
 from training.run.eval_protocols import EVAL_SEED_OFFSET
 
@@ -80,3 +80,15 @@ def test_evaluate_record_writes_both_protocols_into_the_card_and_nothing_else(ti
     bad = run_module("training.evaluate", str(model), "--steps", "4", "--candidates", "4", "--record")
     assert bad.returncode == 2 and "--record needs the one_step protocol's K=1 N=4" in bad.stderr
     assert (model / "model.json").read_bytes() == card_bytes and not list(model.glob(".*tmp*"))
+
+
+def test_the_default_seed_is_a_fresh_evaluation(tmp_path):
+    # Not the seed-0 run's own evaluation seeds (100000 on), on which its best/ was chosen.
+    model = tmp_path / "MultiGoal-v0"
+    shutil.copytree(SERVED_MODEL, model)
+    code, err = call_main(
+        evaluate_main, str(model), "--steps", "4", "1", "--candidates", "4", "--episodes", "1", "--record"
+    )
+    assert code == 0, err
+    card = load_card(model)
+    assert card.eval["standard"].first_env_seed == card.eval["one_step"].first_env_seed == 1000 + EVAL_SEED_OFFSET

@@ -2,9 +2,12 @@
 
     python -m training.evaluate models/Hopper-v5 --steps 4 1 --candidates 1 4 --episodes 10
 
-Uses the evaluation seeds of ``training.train`` (seed + 100000 + episode), the tail
-dropped as in the paper's evaluation; prints one row per (K, N) with the return's mean
-and std, and the NFE per action. ``--json`` prints the rows as JSON.
+Uses the evaluation seeds of ``training.train`` for ``--seed`` (env seeds seed + 100000 +
+episode), the tail dropped as in the paper's evaluation; prints one row per (K, N) with the
+return's mean and std, and the NFE per action. ``--json`` prints the rows as JSON. The
+default ``--seed 1000`` is a fresh evaluation: env seeds 101000 on, which the training
+evaluations of runs with seeds below 1000 never used (their ``best/`` snapshot was chosen
+on their own); pass a run's ``--seed`` to repeat its training evaluations.
 
 ``--record`` writes the two protocols' rows (K = the model's K and K = 1, at the N of the
 card's evaluation, 4 by default) into the folder's ``model.json`` as its ``eval``, with
@@ -32,6 +35,9 @@ from training.run.files import atomic_write_text
 
 # Bounds on a grid cell: far past any protocol, short of a typo's hours or terabytes.
 MAX_STEPS, MAX_CANDIDATES = 1000, 1024
+# The default --seed: env seeds 101000 on, which no training evaluation of a run seeded below
+# 1000 used (docs/checkpoints.md: report a best/ snapshot on other seeds than it was chosen on).
+FRESH_SEED = 1000
 
 
 def evaluate_grid(folder: Path, steps: list[int], candidates: list[int], episodes: int, seed: int) -> list[dict]:
@@ -96,7 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, nargs="+", default=[4, 1], help="K values to evaluate (tail dropped)")
     p.add_argument("--candidates", type=int, nargs="+", default=[4, 1], help="N values (Q-guided selection)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per (K, N)")
-    p.add_argument("--seed", type=int, default=0, help="training seed whose evaluation seeds to use")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=FRESH_SEED,
+        help=f"training seed whose evaluation seeds to use (default {FRESH_SEED}: fresh episodes, env seeds "
+        f"{FRESH_SEED + EVAL_SEED_OFFSET} on; a run's own --seed repeats its training evaluations)",
+    )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.add_argument("--record", action="store_true", help="write both protocols' results into the folder's model.json")
     args = p.parse_args(argv)
