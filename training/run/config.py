@@ -75,7 +75,9 @@ class TrainConfig:
     alpha_lr: float = _opt(3e-4, "temperature learning rate (appendix: 3e-4)")
     tau: float = _opt(0.005, "Polyak rate of the target critics (SAC's 0.005; not in the table)")
     flow_steps: int = _opt(4, "K, flow steps of the hybrid sampler (appendix: 4)")
-    tail_steps: int = _opt(1, "L, stochastic tail steps, the last L of K (appendix: 1); 0 = tail off")
+    tail_steps: int = _opt(
+        1, "L, stochastic tail steps, the last L of K (appendix: 1); 0 = tail off (needs --surrogate-u0)"
+    )
     solver: str = _opt("heun", "ODE solver of the deterministic prefix", choices=("heun", "euler"))
     prefix_network: str = _opt(
         "shared",
@@ -90,7 +92,7 @@ class TrainConfig:
         False,
         "count log N(u0) in the surrogate log-likelihood, as the paper does (Eq. surrogate_logp); off by "
         "default: the critic target, actor and alpha losses use the tail term alone, a lower bound of the "
-        "entropy (docs/results/entropy-decision.md)",
+        "entropy (docs/results/entropy-decision.md); --tail-steps 0 needs it on",
     )
     init_alpha: float = _opt(1.0, "initial temperature alpha (SAC's 1.0; not in the table)")
     learning_starts: int = _opt(5000, "uniform random actions before learning starts")
@@ -131,6 +133,17 @@ class TrainConfig:
                 self.prefix_network == "shared" or self.tail_steps >= 1,
                 "--prefix-network separate needs a stochastic tail (--tail-steps 1 or more): with L = 0 the "
                 "RL loss would train no network",
+            ),
+            (
+                self.prefix_network == "shared" or (self.straightening and self.fm_weight > 0),
+                "--prefix-network separate needs flow straightening (--straightening and --fm-weight above 0): "
+                "L_fm is the only loss that trains v_ode, which runs every prefix step and one-step sampling",
+            ),
+            (
+                self.tail_steps >= 1 or self.surrogate_u0,
+                "--tail-steps 0 needs --surrogate-u0 (the paper's accounting, which counts log N(u0)): without "
+                "a stochastic tail the tail-only log-likelihood is the squash's log-det alone, which bounds no "
+                "entropy, and alpha would penalise the action's magnitude instead",
             ),
             (widths(self.hidden_sizes), f"--hidden-sizes must be positive widths, at most {MAX_WIDTH}"),
             (
@@ -176,7 +189,9 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
         """Inverse of ``to_dict``; unknown keys, and values of the wrong JSON type (a
-        string for a number, a number for a list), are a ``ValueError`` naming the key."""
+        string for a number, a number for a list), are a ``ValueError`` naming the key.
+        A missing key takes its default, except ``surrogate_u0``: a config written before
+        that field existed counted log N(u0), so it reads as ``True``."""
         if not isinstance(data, dict):
             raise ValueError(f"a config is a mapping of fields, got {type(data).__name__}")
         hints = typing.get_type_hints(cls)
@@ -184,6 +199,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
         data = dict(data)
+        # A config without surrogate_u0 predates the field (before --no-surrogate-u0 existed),
+        # when log N(u0) was always counted: the paper's accounting, not today's default.
+        data.setdefault("surrogate_u0", True)
         for key, value in data.items():
             if not _json_type_fits(value, hints[key]):
                 raise ValueError(f"config key {key!r} must be {_type_name(hints[key])}, got {value!r:.60}")
