@@ -62,7 +62,7 @@ def test_only_small_deterministic_calls_run_on_the_event_loop():
     policy.act_with_noise = lambda *args: threads.append(threading.current_thread()) or real(*args)
     obs = np.zeros((1, 2), np.float32)
     for deterministic in (True, False):
-        asyncio.run(Batcher(max_rows=16).act(policy, obs, 1, 1, deterministic, 0))
+        asyncio.run(Batcher(max_rows=16).act(policy, obs, 2, 1, deterministic, 0))  # 3 evaluations each
     assert threads[0] is threading.main_thread() and threads[1] is not threading.main_thread()
 
 
