@@ -11,8 +11,9 @@ PyTorch sampler on random inputs.
 ``--upgrade`` brings a model folder of an older format version to the current one in
 place: a version 1 ``policy.onnx`` integrates on the grid ``i / steps``, which the step
 rule (``model_format.transport_plan``) follows only for steps 1 and K, so the graph is
-rebuilt from the folder's own weights, checked to give the old graph's actions for steps 1
-and K (the card's recorded evaluations stay true), and swapped in with a new card.
+rebuilt from the folder's own weights, checked against PyTorch, as the old graph is for
+steps 1 and K (so both give the same actions there and the card's recorded evaluations
+stay true), and swapped in with a new card.
 
 The trainer writes its snapshots with the same code (``write_snapshots``): at every
 evaluation ``RUN/last/`` is the policy just evaluated and ``RUN/best/`` the one whose
@@ -54,7 +55,7 @@ from model_format import (
 )
 from training.algo.agent import build_actors, build_critic, build_sampler
 from training.algo.flow import score_candidates
-from training.algo.networks import TIME_FREQUENCIES, TwinCritic, VelocityFields
+from training.algo.networks import TIME_FREQUENCIES, FlowActor, TwinCritic, VelocityFields
 from training.algo.onnx_graphs import (
     actor_model,
     critic_model,
@@ -134,7 +135,20 @@ def build_networks(config: TrainConfig, state: Checkpoint) -> tuple[VelocityFiel
     critic.load_state_dict(state.agent["critic"])
     if ode_actor is not None:
         ode_actor.load_state_dict(state.agent["ode_actor"])
+    return evaluation_networks(actor, ode_actor, critic)
+
+
+def evaluation_networks(
+    actor: FlowActor, ode_actor: FlowActor | None, critic: TwinCritic
+) -> tuple[VelocityFields, TwinCritic]:
+    """The loaded networks as the exporter uses them: the fields (v_ode, v_sde) and the
+    critics, in eval mode."""
     return VelocityFields((ode_actor or actor).eval(), actor.eval()), critic.eval()
+
+
+def graph_metadata(card: ModelCard) -> dict[str, str]:
+    """The metadata properties every graph of a model folder carries."""
+    return {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(card.format_version)}
 
 
 def parity_gap(chosen: np.ndarray, candidates: np.ndarray, scores: np.ndarray) -> float:
@@ -175,7 +189,7 @@ def export_state(
     """Write the model folder ``out`` of a run's state (atomically, parity checked)."""
     card = build_card(name or out.name, config, state, snapshot)
     fields, critic = build_networks(config, state)
-    metadata = {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(card.format_version)}
+    metadata = graph_metadata(card)
     models = {
         ACTOR_FILE: actor_model(fields.sde, metadata),
         CRITIC_FILE: critic_model(critic, card.obs_dim, card.act_dim, metadata),
@@ -212,9 +226,7 @@ def upgrade_folder(folder: Path) -> ModelCard | None:
     """Rebuild an older format version's ``policy.onnx`` in place (the module docstring);
     None when ``folder`` is already current. Raises ``ModelFolderError`` for a folder that
     is not a readable model folder, and ``RuntimeError``, writing nothing, when the new
-    graph does not reproduce PyTorch or the old graph."""
-    import onnxruntime as ort
-
+    graph, or the old one at steps 1 and K, does not reproduce PyTorch."""
     verified = read_verified(folder)
     card = verified.card
     if card.format_version == FORMAT_VERSION:
@@ -225,39 +237,24 @@ def upgrade_folder(folder: Path) -> ModelCard | None:
         raise ModelFolderError(f"{folder}: its card's training config cannot rebuild the networks: {exc}") from None
     actor, ode_actor = build_actors(config, card.obs_dim, card.act_dim)
     critic = build_critic(config, card.obs_dim, card.act_dim)
-    graphs = {name: onnx.load_model_from_string(data) for name, data in verified.graphs.items()}
+    protos = {name: onnx.load_model_from_string(data) for name, data in verified.graphs.items()}
     try:
-        load_actor_weights(graphs[ACTOR_FILE], actor)
-        load_critic_weights(graphs[CRITIC_FILE], critic)
+        load_actor_weights(protos[ACTOR_FILE], actor)
+        load_critic_weights(protos[CRITIC_FILE], critic)
         if ode_actor is not None:
-            load_actor_weights(graphs[PREFIX_ACTOR_FILE], ode_actor)
+            load_actor_weights(protos[PREFIX_ACTOR_FILE], ode_actor)
     except (ValueError, KeyError) as exc:
         raise ModelFolderError(f"{folder}: its graphs do not fit its card's network sizes ({exc})") from None
-    fields = VelocityFields((ode_actor or actor).eval(), actor.eval())
-    critic.eval()
+    fields, critic = evaluation_networks(actor, ode_actor, critic)
     new_card = card.model_copy(update={"format_version": FORMAT_VERSION})
-    metadata = {"trfp_model": card.name, "env_id": card.env_id, "format_version": str(FORMAT_VERSION)}
     blobs = dict(verified.graphs)
-    blobs[POLICY_FILE] = policy_model(fields, critic, new_card, metadata).SerializeToString()
-    gap = check_parity(fields, critic, new_card, blobs)
-    if gap > PARITY_TOLERANCE:
-        raise RuntimeError(f"{folder}: the rebuilt policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
-    old, new = (
-        ort.InferenceSession(blobs_, providers=["CPUExecutionProvider"])
-        for blobs_ in (verified.graphs[POLICY_FILE], blobs[POLICY_FILE])
-    )
-    rng = np.random.default_rng(1)
-    for steps in (1, card.sampler.steps):
-        feed = {
-            "obs": rng.standard_normal((16, card.obs_dim)).astype(np.float32),
-            "noise": rng.standard_normal((16, 4, card.act_dim)).astype(np.float32),
-            "steps": np.array(steps, np.int64),
-        }
-        change = float(np.abs(old.run(None, feed)[0] - new.run(None, feed)[0]).max())
-        if change > PARITY_TOLERANCE:
-            raise RuntimeError(
-                f"{folder}: the rebuilt policy.onnx changes {steps}-step actions by {change:.2e}; nothing written"
-            )
+    blobs[POLICY_FILE] = policy_model(fields, critic, new_card, graph_metadata(new_card)).SerializeToString()
+    # Both graphs against PyTorch at steps 1 and K, where the two grids agree: the rebuilt
+    # one must reproduce it, and the old one must have, so the recorded evaluations hold.
+    for which, graphs in (("rebuilt", blobs), ("old", verified.graphs)):
+        gap = check_parity(fields, critic, new_card, graphs)
+        if gap > PARITY_TOLERANCE:
+            raise RuntimeError(f"{folder}: the {which} policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
     return write_model_folder(folder, new_card, blobs)
 
 
