@@ -26,7 +26,6 @@ from model_format.card import (
     read_card,
     read_verified,
     sha256_file,
-    steps_refusal,
     transport_plan,
     write_model_folder,
 )
@@ -57,7 +56,6 @@ __all__ = [
     "read_card",
     "read_verified",
     "sha256_file",
-    "steps_refusal",
     "transport_plan",
     "write_model_folder",
 ]

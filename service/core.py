@@ -17,7 +17,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from model_format import steps_refusal
 from model_format.runtime import Actions, OnnxPolicy
 from service.auth import Credentials, key_refusal
 from service.batching import Batcher, call_work, run_policy, runs_inline
@@ -105,8 +104,8 @@ class ActingCore:
         self, policy: OnnxPolicy, steps: int | None, candidates: int | None, deterministic: bool, options: str = ""
     ) -> tuple[int, int]:
         """Steps and candidates of a request: the card's defaults filled in, limits and the
-        step rule (``model_format.steps_refusal``) checked; refusals name ``{options}steps``
-        and ``{options}candidates``."""
+        step rule checked (the plan is made, or refused, by ``OnnxPolicy.plan``, which keeps
+        it for the call); refusals name ``{options}steps`` and ``{options}candidates``."""
         steps = steps if steps is not None else policy.card.sampler.steps
         candidates = candidates if candidates is not None else policy.card.sampler.default_candidates
         if steps > self.settings.max_steps:
@@ -116,9 +115,10 @@ class ActingCore:
                 f"candidates must be at most {self.settings.max_candidates}, got {shown(candidates)}",
                 f"{options}candidates",
             )
-        refusal = steps_refusal(steps, policy.card.sampler, stochastic=not deterministic)
-        if refusal is not None:
-            raise InvalidInput(refusal, f"{options}steps")
+        try:
+            policy.plan(steps, deterministic)
+        except ValueError as exc:  # the step rule has no plan for it: the message names the counts it takes
+            raise InvalidInput(str(exc), f"{options}steps") from None
         return steps, candidates
 
     async def act(
