@@ -79,16 +79,6 @@ def grpc_status(exc: ServiceError) -> grpc.StatusCode:
     return next(code for kind, code in GRPC_STATUS.items() if isinstance(exc, kind))
 
 
-def refusal(exc: ServiceError) -> str:
-    """The status details of a refusal: the field at fault, then what is wrong."""
-    return exc.located()
-
-
-def metadata_key(metadata) -> Credentials:
-    """``x-api-key`` and ``authorization`` of a call's metadata pairs, read as HTTP reads the headers."""
-    return credentials(metadata or ())
-
-
 def sampler_parameters(parameters) -> dict:
     """``steps``, ``candidates``, ``deterministic`` and ``seed`` from the request's parameter
     map, each of the right kind and range; any other name is refused."""
@@ -242,7 +232,7 @@ class InferenceServicer:
         # Without a key nothing reads the metadata: no tuple of it made per call.
         given = Credentials()
         if self.core.settings.api_key is not None:
-            given = metadata_key(context.invocation_metadata())
+            given = credentials(context.invocation_metadata() or ())
 
         async def gone() -> bool:
             return context.cancelled()
@@ -307,7 +297,7 @@ def _observed(method: str, handler: Callable[..., Awaitable], instance: str) -> 
             return await handler(request, context)
         except ServiceError as exc:
             status = grpc_status(exc)
-            await context.abort(status, refusal(exc))
+            await context.abort(status, exc.located())
         except grpc.aio.AbortError:
             raise
         except Exception:  # a bug: logged here, a plain INTERNAL for the client (no traceback)
@@ -334,7 +324,7 @@ class KeyGate(grpc.aio.ServerInterceptor):
         method = details.method.rsplit("/", 1)[-1]
         if self.api_key is None or method in HEALTH_METHODS or is_public(details.method, self.public_paths):
             return await continuation(details)
-        refused = key_refusal(self.api_key, metadata_key(details.invocation_metadata))
+        refused = key_refusal(self.api_key, credentials(details.invocation_metadata or ()))
         if refused is None:
             return await continuation(details)
         route = details.method if details.method in KNOWN_PATHS else UNMATCHED_ROUTE

@@ -52,9 +52,10 @@ def largest_grpc_request(settings: Settings, obs_dim: int) -> int:
     return settings.max_batch * obs_dim * GRPC_BYTES_PER_VALUE + GRPC_OVERHEAD_BYTES
 
 
-def over_grpc_limit(settings: Settings, registry: ModelRegistry, limit: int) -> list[str]:
+def over_grpc_limit(settings: Settings, registry: ModelRegistry, limit: int) -> dict[str, int]:
     """The loaded models whose largest valid gRPC request is over ``limit`` bytes, the
     message size limit the gRPC server started with (a reload can add a wider model
-    than any loaded at startup; grpc's options cannot change on a running server)."""
-    models = registry.models
-    return sorted(name for name, p in models.items() if largest_grpc_request(settings, p.card.obs_dim) > limit)
+    than any loaded at startup; grpc's options cannot change on a running server), each
+    with that request's size, by name."""
+    sizes = {name: largest_grpc_request(settings, p.card.obs_dim) for name, p in sorted(registry.models.items())}
+    return {name: size for name, size in sizes.items() if size > limit}

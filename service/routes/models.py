@@ -6,7 +6,7 @@ import logging
 
 from fastapi import APIRouter, Request
 
-from service.limits import largest_grpc_request, over_grpc_limit
+from service.limits import over_grpc_limit
 from service.routes import Core, request_credentials, require_json_or_none
 from service.schemas import ErrorBody, ModelList
 
@@ -38,8 +38,7 @@ def reload_models(request: Request, core: Core) -> ModelList:
     core.registry.load_all()
     grpc_limit = getattr(request.app.state, "grpc_message_limit", None)
     if grpc_limit is not None:
-        for name in over_grpc_limit(core.settings, core.registry, grpc_limit):
-            needs = largest_grpc_request(core.settings, core.registry.models[name].card.obs_dim)
+        for name, needs in over_grpc_limit(core.settings, core.registry, grpc_limit).items():
             log.warning(
                 "model %s serves over HTTP, but its largest gRPC request (%d bytes) is over the gRPC "
                 "message size limit fixed at startup (%d bytes): larger gRPC requests get RESOURCE_EXHAUSTED "
