@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import io
 import shutil
@@ -11,12 +12,15 @@ import numpy as np
 import pytest
 import torch
 
-from model_format import read_card, transport_plan
+from model_format import POLICY_FILE, ModelCard, read_card, transport_plan
 from model_format.runtime import OnnxPolicy
-from tests.conftest import REPO, call_main, run_module
+from tests.conftest import REPO, SERVED_MODEL, call_main, run_module
+from training.algo.agent import TRFPAgent
 from training.algo.flow import score_candidates
-from training.export import build_networks, export_run, parity_gap
+from training.algo.onnx_graphs import policy_model
+from training.export import PARITY_TOLERANCE, build_networks, check_parity, export_run, parity_gap, require_parity
 from training.run.checkpoint import MANIFEST_FILE, checkpoint_dir, load_checkpoint, load_config, save_checkpoint
+from training.run.config import TrainConfig
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +68,58 @@ def test_parity_gap_tolerates_only_ties():
     assert parity_gap(np.array([[1.0, 1.0]]), cands, np.array([[-5.0, -4.0]])) == 0.0
     assert parity_gap(np.array([[0.0, 0.0]]), cands, np.array([[-5.0, -4.0]])) == 1.0  # not a tie
     assert parity_gap(np.array([[0.0, 0.0]]), cands, np.array([[-4.00001, -4.0]])) == 0.0  # a float32 tie
+
+
+def test_parity_gap_refuses_an_action_that_is_not_finite():
+    cands = np.array([[[0.0, 0.0], [1.0, 1.0]]])
+    # NaN drops out of min and max, and NaN > bound is False: it must read as infinitely far.
+    assert parity_gap(np.array([[np.nan, 1.0]]), cands, np.array([[-5.0, -4.0]])) == np.inf
+
+
+def _agent_with_box(seed: int, low, high) -> tuple[TRFPAgent, ModelCard]:
+    card = read_card(SERVED_MODEL)  # MultiGoal-v0: 2-d observations and actions
+    card = card.model_copy(update={"action": card.action.model_copy(update={"low": low, "high": high})})
+    torch.manual_seed(seed)
+    config = TrainConfig(hidden_sizes=(16, 16))
+    agent = TRFPAgent(config, card.obs_dim, np.array(low), np.array(high), torch.device("cpu"))
+    return agent, card
+
+
+def _parity_of(agent: TRFPAgent, card: ModelCard, graph_fields=None):
+    graph = policy_model(graph_fields or agent.fields, agent.critic, card, {}).SerializeToString()
+    return check_parity(agent.fields, agent.critic, card, {POLICY_FILE: graph})
+
+
+def test_parity_allows_float32_rounding_of_large_weights_and_refuses_a_wrong_graph():
+    # Weights grow over a long run, and float32's rounding with them: here PyTorch float32
+    # is itself more than the floor away from float64, so a fixed 1e-5 would refuse
+    # the correct graph.
+    agent, card = _agent_with_box(1, [-1.0, -1.0], [1.0, 1.0])
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.mul_(6.0)
+    correct = _parity_of(agent, card)
+    assert correct.ok and correct.allowed > PARITY_TOLERANCE
+    wrong = copy.deepcopy(agent.fields)
+    with torch.no_grad():
+        wrong.sde.linear_layers()[-1].bias[0] += 1e-3
+    refused = _parity_of(agent, card, wrong)
+    assert not refused.ok and refused.gap > 10 * correct.allowed
+    with pytest.raises(RuntimeError, match="differs from PyTorch"):
+        require_parity(refused, "policy.onnx")
+
+
+def test_parity_is_measured_per_dimension_of_the_box():
+    # A wide dimension's rounding (1e3 times a narrow one's, in absolute terms) must not
+    # hide an error on the narrow one: gaps are in half-widths of each dimension.
+    agent, card = _agent_with_box(0, [-1000.0, -1.0], [1000.0, 1.0])
+    assert _parity_of(agent, card).ok
+    wrong = copy.deepcopy(agent.fields)
+    with torch.no_grad():
+        wrong.sde.linear_layers()[-1].bias[1] += 3e-5  # one Heun step moves u by ~3e-5
+    refused = _parity_of(agent, card, wrong)
+    assert not refused.ok
+    assert refused.gap == pytest.approx(3e-5, rel=0.3)
 
 
 def test_stochastic_sampler_matches_pytorch(torch_and_onnx):

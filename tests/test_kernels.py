@@ -61,24 +61,28 @@ def test_the_mish_of_the_networks_uses_it_and_autograd_agrees(kernel):
         assert mish(x).grad_fn is None  # no graph without gradients
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "fp64"])
 def test_the_compiled_layer_stacks_equal_the_python_ones(kernel, monkeypatch, precision):
     # mlp_forward and twin_forward run the networks' own ops in C++: outputs and gradients
     # must be bit-equal to the Python loop's, detach included (no critic weight gradient).
+    # Outputs are fp32, except a float64 copy's (the export's parity reference) stay fp64.
     import training.algo.networks as networks
     from training.algo.precision import Bf16Copy
 
     torch.manual_seed(0)
     actor, critic = networks.FlowActor(11, 3, (32, 32)), networks.TwinCritic(11, 3, (32, 32))
+    dtype = torch.float64 if precision == "fp64" else torch.float32
     if precision == "bf16":
         actor, critic = Bf16Copy(actor), Bf16Copy(critic)
-    obs, u, t = torch.randn(16, 11), torch.randn(16, 3, requires_grad=True), torch.rand(16, 1)
+    actor, critic = (actor.double(), critic.double()) if precision == "fp64" else (actor, critic)
+    obs, t = torch.randn(16, 11, dtype=dtype), torch.rand(16, 1, dtype=dtype)
+    u = torch.randn(16, 3, dtype=dtype, requires_grad=True)
 
     def run():
         u.grad = None
         for p in [*actor.twin.parameters(), *critic.twin.parameters()] if precision == "bf16" else []:
             p.grad = None
-        if precision == "fp32":
+        if precision != "bf16":
             actor.zero_grad(set_to_none=True)
             critic.zero_grad(set_to_none=True)
         velocity, log_sigma = actor(obs, u, t)
@@ -90,7 +94,7 @@ def test_the_compiled_layer_stacks_equal_the_python_ones(kernel, monkeypatch, pr
         return [velocity.detach(), log_sigma.detach(), q.detach(), q_const.detach(), u.grad.clone(), *grads]
 
     compiled = run()
-    assert all(x.dtype == torch.float32 for x in compiled[:4])
+    assert all(x.dtype == dtype for x in compiled[:4])
     # The Python loop, with the same compiled Mish between the layers.
     monkeypatch.setattr(networks, "compiled_kernels", lambda: None)
     monkeypatch.setattr(networks, "mish", kernel.mish_autograd)

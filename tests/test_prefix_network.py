@@ -18,7 +18,7 @@ from training.algo.diagnostics import MC_SAMPLES, action_log_densities, action_l
 from training.algo.flow import integrate, standard_normal_log_prob
 from training.algo.networks import VelocityFields
 from training.algo.onnx_graphs import policy_model
-from training.export import PARITY_TOLERANCE, build_networks, check_parity
+from training.export import build_networks, check_parity
 from training.run.checkpoint import load_checkpoint
 from training.run.config import TrainConfig
 from training.run.metrics import read_metrics
@@ -68,7 +68,7 @@ def test_an_all_tail_sampler_with_a_separate_prefix_exports_with_parity(flow_ste
     agent = TRFPAgent(config, card.obs_dim, low, high, torch.device("cpu"))
     _perturb(agent.ode_actor)  # v_ode far from v_sde: a step given the wrong field shows
     blobs = {POLICY_FILE: policy_model(agent.fields, agent.critic, card, {}).SerializeToString()}
-    assert check_parity(agent.fields, agent.critic, card, blobs) < PARITY_TOLERANCE
+    assert check_parity(agent.fields, agent.critic, card, blobs).ok
 
 
 def test_separate_prefix_needs_a_tail():

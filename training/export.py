@@ -27,7 +27,9 @@ while the run trains, and either can be copied into ``models/`` as it is. The ca
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +76,8 @@ from training.run.checkpoint import (
 )
 from training.run.config import TrainConfig
 
-PARITY_TOLERANCE = 1e-5
+PARITY_TOLERANCE = 1e-5  # the least allowed gap, in half-widths of the action box
+PARITY_ROUNDING = 4.0  # allowed gap: this many times float32 PyTorch's own rounding
 TIE_TOLERANCE = 1e-5  # relative: scores this close are a tie for float32
 
 
@@ -152,35 +155,93 @@ def graph_metadata(card: ModelCard) -> dict[str, str]:
 
 
 def parity_gap(chosen: np.ndarray, candidates: np.ndarray, scores: np.ndarray) -> float:
-    """How far ``chosen`` [B, A] is from PyTorch's choice among ``candidates`` [B, N, A].
+    """How far ``chosen`` [B, A] is from the reference's choice among ``candidates``
+    [B, N, A], in the units both are given in; infinite where ``chosen`` is not finite.
 
     Candidates whose scores tie with the best within float32 rounding count as the
     best: either runtime may round such a tie its own way.
     """
+    if not np.isfinite(chosen).all():  # NaN would drop out of min/max and pass any bound
+        return float("inf")
     best = scores.max(axis=1, keepdims=True)
     near_best = scores >= best - TIE_TOLERANCE * (1.0 + np.abs(best))
     distance = np.abs(candidates - chosen[:, None, :]).max(axis=2)
     return float(np.where(near_best, distance, np.inf).min(axis=1).max())
 
 
-def check_parity(actor: VelocityFields, critic: TwinCritic, card: ModelCard, models: dict[str, bytes]) -> float:
-    """Largest action difference between ``policy.onnx`` and PyTorch on random inputs."""
+@dataclass(frozen=True)
+class Parity:
+    """``policy.onnx`` against PyTorch in float64, in half-widths of the action box.
+
+    ``gap``: the graph's largest distance from the float64 reference's choice.
+    ``allowed``: ``PARITY_ROUNDING`` times float32 PyTorch's own largest distance from the
+    reference over every candidate (float32 rounding grows with the weights, so a fixed
+    bound refuses correct graphs of a long run), and at least ``PARITY_TOLERANCE``.
+    """
+
+    gap: float
+    allowed: float
+
+    @property
+    def ok(self) -> bool:
+        """Whether the graph reproduces PyTorch within float32 rounding."""
+        return self.gap <= self.allowed
+
+
+def float64_copy(fields: VelocityFields, critic: TwinCritic) -> tuple[VelocityFields, TwinCritic]:
+    """Float64 copies of the networks (a shared prefix stays one network)."""
+    fields64 = copy.deepcopy(fields)  # one deepcopy: ``ode is sde`` survives it
+    for network in {id(fields64.ode): fields64.ode, id(fields64.sde): fields64.sde}.values():
+        network.double()
+    return fields64, copy.deepcopy(critic).double()
+
+
+def check_parity(actor: VelocityFields, critic: TwinCritic, card: ModelCard, models: dict[str, bytes]) -> Parity:
+    """``policy.onnx`` against PyTorch on random inputs, at steps 1 and K (``Parity``)."""
     import onnxruntime as ort
 
     session = ort.InferenceSession(models[POLICY_FILE], providers=["CPUExecutionProvider"])
+    actor64, critic64 = float64_copy(actor, critic)
     rng = np.random.default_rng(0)
-    low, high = torch.tensor(card.action.low), torch.tensor(card.action.high)
-    worst = 0.0
+    low, high = np.asarray(card.action.low, np.float64), np.asarray(card.action.high, np.float64)
+    half_width = (high - low) / 2  # only differences are compared: no centre to subtract
+    gap, rounding = 0.0, 0.0
     for steps, candidates in ((1, 4), (card.sampler.steps, 4)):
         obs = rng.standard_normal((8, card.obs_dim)).astype(np.float32)
         noise = rng.standard_normal((8, candidates, card.act_dim)).astype(np.float32)
         onnx_action, _ = session.run(None, {"obs": obs, "noise": noise, "steps": np.array(steps, np.int64)})
         plan = transport_plan(steps, card.sampler, stochastic=False)
-        actions, scores = score_candidates(
-            actor, critic, torch.from_numpy(obs), torch.from_numpy(noise), plan, (high - low) / 2, (high + low) / 2
+        ref_actions, ref_scores = score_candidates(
+            actor64,
+            critic64,
+            torch.from_numpy(obs).double(),
+            torch.from_numpy(noise).double(),
+            plan,
+            torch.from_numpy(half_width),
+            torch.from_numpy((high + low) / 2),
         )
-        worst = max(worst, parity_gap(onnx_action, actions.numpy(), scores.numpy()))
-    return worst
+        f32_actions, _ = score_candidates(
+            actor,
+            critic,
+            torch.from_numpy(obs),
+            torch.from_numpy(noise),
+            plan,
+            torch.tensor(half_width, dtype=torch.float32),
+            torch.tensor((high + low) / 2, dtype=torch.float32),
+        )
+        reference = ref_actions.numpy() / half_width
+        gap = max(gap, parity_gap(onnx_action / half_width, reference, ref_scores.numpy()))
+        rounding = max(rounding, float(np.abs(f32_actions.numpy() / half_width - reference).max()))
+    return Parity(gap=gap, allowed=max(PARITY_TOLERANCE, PARITY_ROUNDING * rounding))
+
+
+def require_parity(parity: Parity, what: str) -> None:
+    """Refuse, writing nothing, a graph that does not reproduce PyTorch."""
+    if not parity.ok:
+        raise RuntimeError(
+            f"{what} differs from PyTorch by {parity.gap:.2e} half-widths of the action box"
+            f" (allowed {parity.allowed:.2e}); nothing written"
+        )
 
 
 def export_state(
@@ -198,9 +259,7 @@ def export_state(
     if fields.separate:
         models[PREFIX_ACTOR_FILE] = prefix_actor_model(fields.ode, metadata)
     blobs = {name: model.SerializeToString() for name, model in models.items()}
-    gap = check_parity(fields, critic, card, blobs)
-    if gap > PARITY_TOLERANCE:
-        raise RuntimeError(f"policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
+    require_parity(check_parity(fields, critic, card, blobs), "policy.onnx")
     return write_model_folder(out, card, blobs)
 
 
@@ -252,9 +311,7 @@ def upgrade_folder(folder: Path) -> ModelCard | None:
     # Both graphs against PyTorch at steps 1 and K, where the two grids agree: the rebuilt
     # one must reproduce it, and the old one must have, so the recorded evaluations hold.
     for which, graphs in (("rebuilt", blobs), ("old", verified.graphs)):
-        gap = check_parity(fields, critic, new_card, graphs)
-        if gap > PARITY_TOLERANCE:
-            raise RuntimeError(f"{folder}: the {which} policy.onnx differs from PyTorch by {gap:.2e}; nothing written")
+        require_parity(check_parity(fields, critic, new_card, graphs), f"{folder}: the {which} policy.onnx")
     return write_model_folder(folder, new_card, blobs)
 
 

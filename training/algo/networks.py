@@ -83,7 +83,8 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
 def run_mlp(layers: list[nn.Linear], x: torch.Tensor) -> torch.Tensor:
     """Linear layers with Mish between them; the input is cast to the weights' dtype and
     the output comes back as fp32 (bf16 weights under ``--precision bf16``: the whole
-    network in bf16, the time features, computed before, in fp32). On CPU, one call of the
+    network in bf16, the time features, computed before, in fp32), or as fp64 for fp64
+    weights (the float64 copy that the export's parity check takes as its reference). On CPU, one call of the
     compiled ``mlp_forward`` where it is built (the same ops without the Python between)."""
     kernels = _kernels_for(x)
     if kernels is not None:
@@ -94,7 +95,12 @@ def run_mlp(layers: list[nn.Linear], x: torch.Tensor) -> torch.Tensor:
         x = F.linear(x, layer.weight, layer.bias)
         if i < last:
             x = mish(x)
-    return x.float()
+    return as_output(x)
+
+
+def as_output(x: torch.Tensor) -> torch.Tensor:
+    """A network's output dtype: fp32, except fp64 stays fp64 (the parity reference)."""
+    return x if x.dtype == torch.float64 else x.float()
 
 
 def time_features(t: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
@@ -225,4 +231,4 @@ class TwinCritic(nn.Module):
             x = torch.baddbmm(b, x, w)
             if i < last:
                 x = mish(x)
-        return x.squeeze(-1).float()
+        return as_output(x.squeeze(-1))

@@ -1,6 +1,6 @@
 // The networks' layer stacks as one C++ call each: Linear (or the twin critics' batched
-// baddbmm) with Mish between, the input cast to the weights' dtype and the output to fp32,
-// as training/networks.py's Python path does. The ops are ATen's own, so autograd records
+// baddbmm) with Mish between, the input cast to the weights' dtype and the output to fp32
+// (fp64 stays fp64: the export's parity reference), as training/networks.py's Python path does. The ops are ATen's own, so autograd records
 // them as usual; what this saves is the Python between them (module calls, argument
 // parsing): ~80 network evaluations per update, ~1 ms of a 20 ms one-thread update.
 // Appended to mish.cpp's source (mish_autograd is defined there).
@@ -14,7 +14,7 @@ torch::Tensor mlp_forward(torch::Tensor x, const std::vector<torch::Tensor>& wei
     x = at::linear(x, weights[i], biases[i]);
     if (i < last) x = mish_autograd(x);
   }
-  return x.to(at::kFloat);
+  return x.scalar_type() == at::kDouble ? x : x.to(at::kFloat);
 }
 
 // Twin critics: weights [2, in, out], biases [2, 1, out]; x [B, in] -> Q-values [2, B].
@@ -30,5 +30,6 @@ torch::Tensor twin_forward(torch::Tensor x, const std::vector<torch::Tensor>& we
     x = at::baddbmm(b, x, w);
     if (i < last) x = mish_autograd(x);
   }
-  return x.squeeze(-1).to(at::kFloat);
+  x = x.squeeze(-1);
+  return x.scalar_type() == at::kDouble ? x : x.to(at::kFloat);
 }
