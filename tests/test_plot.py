@@ -135,3 +135,54 @@ def test_a_figure_is_written_whole_or_the_old_one_is_kept(tiny_run, tmp_path):
     assert out.read_bytes() == b"the old figure" and sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]
     wrote = run_module("training.plot", str(tiny_run), "--out", str(tmp_path / "curves"), check=True)
     assert wrote.stdout.strip() == f"wrote {tmp_path / 'curves.png'}" and (tmp_path / "curves.png").exists()
+
+
+def _seed_runs(tiny_run, tmp_path, lengths: dict[int, int]) -> list:
+    """Copies of ``tiny_run`` as seeds of one group, each cut to its number of evaluations."""
+    import csv
+
+    rows = read_metrics(tiny_run)
+    runs = []
+    for seed, n in lengths.items():
+        run = tmp_path / f"run-s{seed}"
+        run.mkdir()
+        config = json.loads((tiny_run / "config.json").read_text()) | {"seed": seed}
+        (run / "config.json").write_text(json.dumps(config))
+        with open(run / "metrics.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows[:n])
+        runs.append(run)
+    return runs
+
+
+def test_per_seed_draws_each_run_whole_and_the_mean_says_where_it_is_cut(tiny_run, tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    from training import plot as plot_module
+
+    rows = read_metrics(tiny_run)
+    assert len(rows) >= 2
+    runs = _seed_runs(tiny_run, tmp_path, {0: len(rows), 1: 1})
+    drawn = []
+    original = matplotlib.axes.Axes.plot
+
+    def recording_plot(ax, x, *args, **kwargs):
+        drawn.append((len(x), kwargs["label"]))
+        return original(ax, x, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", recording_plot)
+    plot_module.plot(runs, tmp_path / "each.png", per_seed=True)
+    lengths = {label.rsplit(", ", 1)[1]: n for n, label in drawn}
+    assert lengths == {"seed 0": len(rows), "seed 1": 1}  # each seed whole, in both panels
+    drawn.clear()
+    plot_module.plot(runs, tmp_path / "mean.png")
+    assert {n for n, _ in drawn} == {1}  # the mean over the one common evaluation
+    monkeypatch.undo()
+    proc = run_module("training.plot", *map(str, runs), "--out", str(tmp_path / "cli.png"), check=True)
+    assert f"ends at {int(rows[0]['step']):,} env steps" in proc.stderr
+    assert f"seed 0 goes on to {int(rows[-1]['step']):,}" in proc.stderr
+    quiet = run_module("training.plot", *map(str, runs), "--out", str(tmp_path / "cli.png"), "--per-seed", check=True)
+    assert "note:" not in quiet.stderr
+    refused = run_module("training.plot", *map(str, runs), "--table", "--per-seed")
+    assert refused.returncode == 2 and "--per-seed draws curves" in refused.stderr

@@ -1,11 +1,14 @@
 """Learning curves of one or more runs, standard and one-step, mean and std over seeds.
 
-    python -m training.plot RUN [RUN ...] --out FIG.png [--table] [--evaluations] [--diagnostics [--every STEPS]]
+    python -m training.plot RUN [RUN ...] --out FIG.png [--per-seed]
+    python -m training.plot RUN [RUN ...] [--table] [--evaluations] [--diagnostics [--every STEPS]]
 
 A RUN is a run folder, a ``metrics.csv``, or a sweep folder (``training.sweep``: its
 trials, grouped by task and variant). Runs that differ only in their seed are grouped
 into one curve (mean, shaded one std); runs of several tasks give one figure per task
-(``FIG-TASK.png``). ``--table`` prints, as markdown, the last
+(``FIG-TASK.png``). Seeds of one group are averaged over their common evaluations only:
+a shorter seed cuts the curve, which the command says on stderr; ``--per-seed`` draws
+each run whole, one line per seed, instead. ``--table`` prints, as markdown, the last
 common evaluation of each group: mean and std over seeds of the seeds' mean returns, and
 each seed's value. ``--evaluations`` prints every evaluation of each run, one row per
 evaluation step: mean +- std over its episodes per protocol and the share of episodes
@@ -91,6 +94,8 @@ def load_curves(runs: list[Path]) -> dict[str, list[dict[str, np.ndarray]]]:
         folder = run.parent if run.name == METRICS_FILE else run
         rows = evaluated_rows(folder)
         curve = {"step": np.array([int(r["step"]) for r in rows]), "baseline": "eval/return_mean" in rows[0]}
+        seed = read_config_json(folder).get("seed")
+        curve["who"] = f"seed {seed}" if seed is not None else folder.name
         for protocol in PROTOCOLS:
             # A baseline run (training.baselines) has one protocol: drawn in both panels.
             column = f"eval/{protocol}_return_mean"
@@ -113,9 +118,26 @@ def evaluated_rows(folder: Path) -> list[dict[str, str]]:
     return rows
 
 
-def plot(runs: list[Path], out: Path, title: str | None = None) -> Path:
+def cut_curves(runs: list[Path]) -> list[str]:
+    """One line per group whose seeds' curves the mean cuts: a seed with more
+    evaluations than the group has in common (the plot's note without ``--per-seed``)."""
+    notes = []
+    for label, curves in load_curves(runs).items():
+        common = min(len(c["step"]) for c in curves)
+        longest = max(curves, key=lambda c: len(c["step"]))
+        if len(longest["step"]) > common:
+            notes.append(
+                f"{label}: the mean over {len(curves)} seeds ends at {int(longest['step'][common - 1]):,} env steps,"
+                f" their last common evaluation ({longest['who']} goes on to {int(longest['step'][-1]):,});"
+                " --per-seed draws each run whole"
+            )
+    return notes
+
+
+def plot(runs: list[Path], out: Path, title: str | None = None, per_seed: bool = False) -> Path:
     """Draw one panel per protocol and save to ``out`` (``.png`` added where it has no
-    extension), written whole or not at all; returns the path written."""
+    extension), written whole or not at all; returns the path written. Each group is its
+    seeds' mean and std over their common evaluations, or with ``per_seed`` each run whole."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -125,6 +147,10 @@ def plot(runs: list[Path], out: Path, title: str | None = None) -> Path:
     fig, axes = plt.subplots(1, len(PROTOCOLS), figsize=(6 * len(PROTOCOLS), 4), sharey=True)
     for ax, protocol in zip(axes, PROTOCOLS):
         for label, curves in groups.items():
+            if per_seed:
+                for curve in curves:
+                    ax.plot(curve["step"], curve[protocol], label=f"{label}, {curve['who']}")
+                continue
             n = min(len(c["step"]) for c in curves)  # align seeds on their common evaluations
             steps = curves[0]["step"][:n]
             values = np.stack([c[protocol][:n] for c in curves])
@@ -279,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--out", type=Path, default=None, help="PNG file to write")
     parser.add_argument("--title", default=None, help="title prefix")
+    parser.add_argument(
+        "--per-seed", action="store_true", help="--out: each run whole, not the seeds' mean over common evaluations"
+    )
     parser.add_argument("--table", action="store_true", help="print the markdown summary of the last evaluation")
     parser.add_argument("--evaluations", action="store_true", help="print every evaluation of each run as markdown")
     parser.add_argument(
@@ -309,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None and not (args.table or args.evaluations or args.diagnostics):
         print("error: give --out FIG.png, --table, --evaluations, --diagnostics, or several", file=sys.stderr)
         return 2
+    if args.per_seed and args.out is None:
+        print("error: --per-seed draws curves: give --out FIG.png", file=sys.stderr)
+        return 2
     if args.every < 0:
         print(f"error: --every must be 0 or more, got {args.every}", file=sys.stderr)
         return 2
@@ -322,10 +354,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             by_task = runs_by_task(expand_sweeps(args.runs))
             if len(by_task) == 1:
-                print(f"wrote {plot(args.runs, args.out, args.title)}")
+                print(f"wrote {plot(args.runs, args.out, args.title, args.per_seed)}")
             for task, runs in by_task.items() if len(by_task) > 1 else ():  # curves per task
                 out = args.out.with_name(f"{args.out.stem}-{task}{args.out.suffix}")
-                print(f"wrote {plot(runs, out, f'{args.title}: {task}' if args.title else task)}")
+                print(f"wrote {plot(runs, out, f'{args.title}: {task}' if args.title else task, args.per_seed)}")
+            for note in [] if args.per_seed else cut_curves(args.runs):
+                print(f"note: {note}", file=sys.stderr)
     except (ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
