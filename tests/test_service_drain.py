@@ -16,8 +16,9 @@ from protocol import oip
 from tests.conftest import free_port, grpc_call, server_process
 
 # The heaviest request the default limits allow (TRFP_MAX_WORK actor evaluations): about
-# 2 s on a busy 2-core machine, and heavy calls run one at a time (TRFP_HEAVY_CONCURRENCY),
-# so a few of them keep the replica busy well past the drain delay.
+# 0.4 s on an idle core and 2 s on a busy 2-core machine, and heavy calls run one at a time
+# (TRFP_HEAVY_CONCURRENCY), so 20 of them keep the replica busy past the drain delay on
+# either (8-40 s of work, inside the 120 s request timeout).
 HEAVY = {"observations": [[0.1, 0.2]] * 1024, "steps": 32, "candidates": 4, "deterministic": False}
 CHEAP = {"observation": [0.1, 0.2], "steps": 1}
 
@@ -72,7 +73,7 @@ def test_sigterm_fails_readiness_answers_every_accepted_request_and_exits(model_
     }
     target = f"127.0.0.1:{port}"
     with server_process(model_dir, log=tmp_path / "server.log", **env) as (url, proc):
-        threads, done = in_flight(url, target, http_requests=4)
+        threads, done = in_flight(url, target, http_requests=20)
         signalled = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         time.sleep(0.2)
@@ -98,7 +99,7 @@ def test_sigterm_fails_readiness_answers_every_accepted_request_and_exits(model_
         proc.wait(timeout=timeout + 30)
         exited = time.monotonic()
     log = (tmp_path / "server.log").read_text()
-    assert {key: status for key, (status, _) in done.items()} == {0: 200, 1: 200, 2: 200, 3: 200, "grpc": 200}, log
+    assert {key: status for key, (status, _) in done.items()} == {**dict.fromkeys(range(20), 200), "grpc": 200}, log
     # Some of that work was still running when the port closed: the drain finished it.
     assert max(at for _, at in done.values()) > closed, (done, closed)
     assert closed - signalled >= delay
@@ -108,11 +109,11 @@ def test_sigterm_fails_readiness_answers_every_accepted_request_and_exits(model_
 
 
 def test_the_drain_timeout_bounds_the_exit(model_dir, tmp_path):
-    # 16 heavy requests queue up about 30 s of work (one at a time); with a 1 s drain
+    # 32 heavy requests queue up 13-60 s of work (one at a time); with a 1 s drain
     # timeout the process exits after the call that is running, dropping the rest.
     env = {"TRFP_DRAIN_DELAY_S": "0", "TRFP_DRAIN_TIMEOUT_S": "1", "TRFP_REQUEST_TIMEOUT_S": "600"}
     with server_process(model_dir, log=tmp_path / "server.log", **env) as (url, proc):
-        threads, done = in_flight(url, None, http_requests=16)
+        threads, done = in_flight(url, None, http_requests=32)
         signalled = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=120)
@@ -122,5 +123,5 @@ def test_the_drain_timeout_bounds_the_exit(model_dir, tmp_path):
     log = (tmp_path / "server.log").read_text()
     statuses = [status for status, _ in done.values()]
     assert exited - signalled < 15, (exited - signalled, log)
-    assert statuses.count(200) < 8, statuses  # most were dropped, not computed
+    assert statuses.count(200) < 16, statuses  # most were dropped, not computed
     assert "timeout graceful shutdown exceeded" in log, log
