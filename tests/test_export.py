@@ -91,9 +91,9 @@ def _parity_of(agent: TRFPAgent, card: ModelCard, graph_fields=None):
 
 
 def test_parity_allows_float32_rounding_of_large_weights_and_refuses_a_wrong_graph():
-    # Weights grow over a long run, and float32's rounding with them: here PyTorch float32
-    # is itself more than the floor away from float64, so a fixed 1e-5 would refuse
-    # the correct graph.
+    # Weights grow over a long run, and float32's rounding with them: here float32 PyTorch
+    # is itself more than the 1e-5 floor away from float64, so a correct float32 graph
+    # can be too, and the allowance follows the rounding.
     agent, card = _agent_with_box(1, [-1.0, -1.0], [1.0, 1.0])
     with torch.no_grad():
         for p in agent.actor.parameters():

@@ -161,7 +161,7 @@ def parity_gap(chosen: np.ndarray, candidates: np.ndarray, scores: np.ndarray) -
     Candidates whose scores tie with the best within float32 rounding count as the
     best: either runtime may round such a tie its own way.
     """
-    if not np.isfinite(chosen).all():  # NaN would drop out of min/max and pass any bound
+    if not np.isfinite(chosen).all():  # NaN: check_parity's max() would drop it
         return float("inf")
     best = scores.max(axis=1, keepdims=True)
     near_best = scores >= best - TIE_TOLERANCE * (1.0 + np.abs(best))

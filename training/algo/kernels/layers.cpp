@@ -1,8 +1,9 @@
 // The networks' layer stacks as one C++ call each: Linear (or the twin critics' batched
 // baddbmm) with Mish between, the input cast to the weights' dtype and the output to fp32
-// (fp64 stays fp64: the export's parity reference), as training/networks.py's Python path does. The ops are ATen's own, so autograd records
-// them as usual; what this saves is the Python between them (module calls, argument
-// parsing): ~80 network evaluations per update, ~1 ms of a 20 ms one-thread update.
+// (fp64 stays fp64: the export's parity reference), as training/networks.py's Python path
+// does. The ops are ATen's own, so autograd records them as usual; what this saves is the
+// Python between them (module calls, argument parsing): ~80 network evaluations per
+// update, ~1 ms of a 20 ms one-thread update.
 // Appended to mish.cpp's source (mish_autograd is defined there).
 
 torch::Tensor mlp_forward(torch::Tensor x, const std::vector<torch::Tensor>& weights,
