@@ -149,7 +149,8 @@ def plot(runs: list[Path], out: Path, title: str | None = None, per_seed: bool =
         for label, curves in groups.items():
             if per_seed:
                 for curve in curves:
-                    ax.plot(curve["step"], curve[protocol], label=f"{label}, {curve['who']}")
+                    # Markers: a seed with one evaluation so far is a point, not an empty line.
+                    ax.plot(curve["step"], curve[protocol], marker="o", markersize=3, label=f"{label}, {curve['who']}")
                 continue
             n = min(len(c["step"]) for c in curves)  # align seeds on their common evaluations
             steps = curves[0]["step"][:n]
